@@ -1,0 +1,86 @@
+"""Argument checks shared by the functional API: they run before any kernel launch and raise
+``TypeError`` (wrong type or dtype) or ``ValueError`` (wrong shape, device or value), naming the argument."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+INDEX_DTYPES = (torch.int32, torch.int64)
+
+
+def tensor(name: str, value: object, *, ndim: int | None = None, dtypes: Sequence[torch.dtype] | None = None,
+           shape: Sequence[int | None] | None = None) -> torch.Tensor:
+    """Check that ``value`` is a tensor of the given rank, dtype family and shape (``None`` = any size)."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
+    if ndim is not None and value.dim() != ndim:
+        raise ValueError(f"{name}: expected a {ndim}-D tensor, got shape {tuple(value.shape)}")
+    if dtypes is not None and value.dtype not in dtypes:
+        names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
+        raise TypeError(f"{name}: expected dtype in ({names}), got {str(value.dtype).replace('torch.', '')}")
+    if shape is not None:
+        if value.dim() != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
+            want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+            raise ValueError(f"{name}: expected shape {want}, got {tuple(value.shape)}")
+    return value
+
+
+def same_device(names_and_tensors: Sequence[tuple[str, torch.Tensor]]) -> torch.device:
+    """All tensors on one device; returns it."""
+    first_name, first = names_and_tensors[0]
+    for name, t in names_and_tensors[1:]:
+        if t.device != first.device:
+            raise ValueError(f"{name}: expected device {first.device} (the device of {first_name}), got {t.device}")
+    return first.device
+
+
+def int_tuple(name: str, value: object, length: int, *, minimum: int = 1) -> tuple[int, ...]:
+    """A tuple of ``length`` Python ints, each ``>= minimum``."""
+    if isinstance(value, torch.Tensor):
+        value = value.tolist()
+    if not isinstance(value, Sequence) or isinstance(value, (str, bytes)) or len(value) != length:
+        raise ValueError(f"{name}: expected a sequence of {length} integers, got {value!r}")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise TypeError(f"{name}: expected integers, got {value!r}")
+        if v < minimum:
+            raise ValueError(f"{name}: every entry must be >= {minimum}, got {value!r}")
+        out.append(int(v))
+    return tuple(out)
+
+
+def float_tuple(name: str, value: object, length: int, *, positive: bool = False) -> tuple[float, ...]:
+    """A tuple of ``length`` finite Python floats (strictly positive if asked)."""
+    if isinstance(value, torch.Tensor):
+        value = value.tolist()
+    if not isinstance(value, Sequence) or isinstance(value, (str, bytes)) or len(value) != length:
+        raise ValueError(f"{name}: expected a sequence of {length} numbers, got {value!r}")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(f"{name}: expected numbers, got {value!r}")
+        v = float(v)
+        if v != v or v in (float("inf"), float("-inf")):
+            raise ValueError(f"{name}: entries must be finite, got {value!r}")
+        if positive and v <= 0:
+            raise ValueError(f"{name}: entries must be > 0, got {value!r}")
+        out.append(v)
+    return tuple(out)
+
+
+def positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if value <= 0:
+        raise ValueError(f"{name}: expected a positive int, got {value}")
+    return value
+
+
+def choice(name: str, value: object, options: Sequence[str]) -> str:
+    if value not in options:
+        raise ValueError(f"{name}: expected one of {', '.join(options)}, got {value!r}")
+    return str(value)

@@ -1,0 +1,1 @@
+"""Segment reduction of rows into segments (sum, mean, max) and the row gathers its gradients use."""

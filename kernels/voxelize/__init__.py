@@ -1,0 +1,1 @@
+"""Dynamic voxelization: points -> unique voxel coords (sorted by key), point->voxel index, counts."""

@@ -1,0 +1,1 @@
+"""``nn.Module``s of UniLION, built on ``unilion.autograd`` only."""
