@@ -1,0 +1,1 @@
+"""Selective scan (Mamba S6): the linear group RNN operator."""
