@@ -16,6 +16,8 @@ def warp() -> Any:
     import warp as wp
 
     wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):  # module-load timings are printed at INFO level
+        wp.config.log_level = wp.LOG_WARNING
     wp.init()
     return wp
 

@@ -52,5 +52,6 @@ def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 def scatter_to_argmax(grad_out: torch.Tensor, argmax: torch.Tensor, num_rows: int) -> torch.Tensor:
     """Gradient of max: grad_src[argmax[m, c], c] = grad_out[m, c]. -> [num_rows, C]."""
     grad_src = grad_out.new_zeros((num_rows, grad_out.shape[1]))
-    hit = argmax >= 0
-    return grad_src.scatter_add_(0, argmax.clamp(min=0), torch.where(hit, grad_out, torch.zeros_like(grad_out)))
+    seg, channel = torch.nonzero(argmax >= 0, as_tuple=True)
+    grad_src[argmax[seg, channel], channel] = grad_out[seg, channel]  # each (row, channel) at most once
+    return grad_src

@@ -1,0 +1,93 @@
+"""Warp unique of int64 keys, two ways, chosen by the key range:
+
+- dense (key range up to ``DENSE_CELLS_PER_KEY`` cells per key, at most 2^30): a direct-address bit
+  table over the range. Marking is one atomic OR per key; the rank of a key among the unique keys is the
+  number of set bits below it (word popcounts + a prefix sum), so the output comes out sorted with no
+  sort at all. This is the voxel-grid case: 2 x 32 x 360 x 360 cells are a 1 MB table.
+- hashed (sparse key ranges): open-addressing hash set with CAS insertion, then a radix sort of only
+  the unique keys, and every input ranked through its slot.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from unilion.kernels import warp_common as wc
+from unilion.kernels.keys import key_bits
+
+DENSE_CELLS_PER_KEY = 320  # a bitmap word costs ~1/10 of a hash probe: stay dense while words <= 10 * keys
+DENSE_MAX_CELLS = 1 << 30
+
+
+def use_dense_table(num_keys: int, key_range: int) -> bool:
+    return key_range <= DENSE_MAX_CELLS and key_range <= max(DENSE_CELLS_PER_KEY * num_keys, 1 << 16)
+
+
+def table_capacity(n: int) -> int:
+    """A power of two >= 2n: load factor <= 0.5 keeps linear probing short."""
+    return 1 << max(4, (2 * n - 1).bit_length())
+
+
+def unique_keys(keys: torch.Tensor, max_key: int | None = None, dense: bool | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """keys int64 [N] (negative = invalid) -> (unique int64 [M] ascending, inverse int64 [N] (-1 for
+    invalid), counts int32 [M]).
+
+    ``max_key``: an upper bound of the keys (saves a device reduction); ``dense`` forces a table kind.
+    """
+    n = keys.shape[0]
+    if n == 0:
+        empty = torch.empty(0, dtype=torch.int64, device=keys.device)
+        return empty, empty.clone(), torch.empty(0, dtype=torch.int32, device=keys.device)
+    if max_key is None:
+        max_key = max(int(keys.max()), 0)
+    if dense is None:
+        dense = use_dense_table(n, max_key + 1)
+    return _unique_dense(keys, max_key) if dense else _unique_hashed(keys, max_key)
+
+
+def bitmap_ranks(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Bit table of the keys: (words int32 [W], per-word exclusive offsets int32 [W], set-bit total)."""
+    num_words = max_key // 32 + 1
+    words = torch.zeros(num_words, dtype=torch.int32, device=keys.device)
+    wc.launch(wc.mark_bits, keys.shape[0], [wc.arr(keys), wc.arr(words, wc.wp.uint32)], keys)
+    popcounts = torch.empty_like(words)
+    wc.launch(wc.word_popcounts, num_words, [wc.arr(words, wc.wp.uint32), wc.arr(popcounts)], keys)
+    offsets, total = wc.exclusive_scan(popcounts)
+    return words, offsets, total
+
+
+def _unique_dense(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    words, offsets, m = bitmap_ranks(keys, max_key)
+    unique = torch.empty(m, dtype=torch.int64, device=keys.device)
+    wc.launch(wc.emit_set_bits, words.shape[0], [wc.arr(words, wc.wp.uint32), wc.arr(offsets), wc.arr(unique)], keys)
+    inverse = torch.empty_like(keys)
+    counts = torch.zeros(m, dtype=torch.int32, device=keys.device)
+    wc.launch(wc.rank_by_bitmap, keys.shape[0],
+              [wc.arr(keys), wc.arr(words, wc.wp.uint32), wc.arr(offsets), wc.arr(inverse), wc.arr(counts)], keys)
+    return unique, inverse, counts
+
+
+def _unique_hashed(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    n = keys.shape[0]
+    device = keys.device
+    capacity = table_capacity(n)
+    table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
+    slot_of = torch.empty(n, dtype=torch.int64, device=device)
+    wc.launch(wc.hash_insert, n, [wc.arr(keys), wc.arr(table), capacity - 1, wc.arr(slot_of)], keys)
+
+    counter = torch.zeros(1, dtype=torch.int32, device=device)
+    unsorted_keys = torch.empty(n, dtype=torch.int64, device=device)
+    unsorted_slots = torch.empty(n, dtype=torch.int64, device=device)
+    wc.launch(wc.compact_table, capacity,
+              [wc.arr(table), wc.arr(counter), wc.arr(unsorted_keys), wc.arr(unsorted_slots)], keys)
+    m = int(counter.item())
+    unique, slots = wc.sort_pairs(unsorted_keys[:m], unsorted_slots[:m], key_bits(max_key))
+
+    rank_of_slot = torch.empty(capacity, dtype=torch.int64, device=device)
+    wc.launch(wc.rank_slots, m, [wc.arr(slots), wc.arr(rank_of_slot)], keys)
+    inverse = torch.empty(n, dtype=torch.int64, device=device)
+    counts = torch.zeros(m, dtype=torch.int32, device=device)
+    wc.launch(wc.inverse_and_counts, n, [wc.arr(slot_of), wc.arr(rank_of_slot), wc.arr(inverse), wc.arr(counts)],
+              keys)
+    return unique, inverse, counts

@@ -1,0 +1,27 @@
+"""Warp coordinate merge: down-scaled keys in one kernel, then the Warp hash unique."""
+
+from __future__ import annotations
+
+import torch
+
+from unilion.kernels import warp_common as wc
+from unilion.kernels.hash_unique.warp import unique_keys
+from unilion.kernels.keys import merged_shape
+
+wp = wc.wp
+
+
+def merge_coords(coords: torch.Tensor, spatial_shape: tuple[int, int, int], downscale: tuple[int, int, int]
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """coords int32 [N, 4] (b, z, y, x), downscale (sx, sy, sz) ->
+    (unique coords int32 [M, 4] on the merged grid sorted by key, inverse int64 [N], counts int32 [M])."""
+    n = coords.shape[0]
+    z_size, y_size, x_size = merged_shape(spatial_shape, downscale)
+    shape = wp.vec3l(x_size, y_size, z_size)
+    keys = torch.empty(n, dtype=torch.int64, device=coords.device)
+    wc.launch(wc.linear_keys, n, [wc.arr(coords), wp.vec3l(*downscale), shape, wc.arr(keys)], coords)
+    batch_bound = int(coords[:, 0].max()) + 1 if n else 1
+    unique, inverse, counts = unique_keys(keys, max_key=batch_bound * z_size * y_size * x_size - 1)
+    out = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=coords.device)
+    wc.launch(wc.decode_keys, unique.shape[0], [wc.arr(unique), shape, wc.arr(out)], coords)
+    return out, inverse, counts

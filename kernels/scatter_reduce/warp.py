@@ -1,0 +1,150 @@
+"""Warp segment reductions and row gathers (float32 and float64).
+
+Row kernels launch as (rows, lanes): lane t handles channels t, t + lanes, ... (see
+``warp_common.channel_lanes``). Conventions as in the reference: negative index rows are skipped, empty
+segments give 0, max's argmax is the lowest row attaining the maximum.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from unilion.kernels import warp_common as wc
+
+wp = wc.wp
+
+
+@wp.kernel
+def add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
+             out: wp.array2d(dtype=Any)):
+    row, lane = wp.tid()
+    seg = index[row]
+    if seg >= wp.int64(0):
+        s = wp.int32(seg)
+        for c in range(lane, src.shape[1], lanes):
+            wp.atomic_add(out, s, c, src[row, c])
+
+
+@wp.kernel
+def max_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
+             out: wp.array2d(dtype=Any)):
+    row, lane = wp.tid()
+    seg = index[row]
+    if seg >= wp.int64(0):
+        s = wp.int32(seg)
+        for c in range(lane, src.shape[1], lanes):
+            wp.atomic_max(out, s, c, src[row, c])
+
+
+@wp.kernel
+def argmax_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), out: wp.array2d(dtype=Any),
+                lanes: int, argmax: wp.array2d(dtype=wp.int64)):
+    row, lane = wp.tid()
+    seg = index[row]
+    if seg >= wp.int64(0):
+        s = wp.int32(seg)
+        for c in range(lane, src.shape[1], lanes):
+            if src[row, c] == out[s, c]:
+                wp.atomic_min(argmax, s, c, wp.int64(row))
+
+
+@wp.kernel
+def finish_max(argmax: wp.array2d(dtype=wp.int64), no_row: wp.int64, lanes: int, out: wp.array2d(dtype=Any)):
+    """Empty (segment, channel) pairs: value 0, argmax -1."""
+    seg, lane = wp.tid()
+    for c in range(lane, out.shape[1], lanes):
+        if argmax[seg, c] == no_row:
+            argmax[seg, c] = wp.int64(-1)
+            out[seg, c] = type(out[seg, c])(0.0)
+
+
+@wp.kernel
+def count_rows(index: wp.array(dtype=wp.int64), counts: wp.array(dtype=Any)):
+    row = wp.tid()
+    seg = index[row]
+    if seg >= wp.int64(0):
+        wp.atomic_add(counts, wp.int32(seg), type(counts[0])(1.0))
+
+
+@wp.kernel
+def divide_rows(counts: wp.array(dtype=Any), lanes: int, out: wp.array2d(dtype=Any)):
+    seg, lane = wp.tid()
+    n = counts[seg]
+    if n > type(n)(1.0):
+        for c in range(lane, out.shape[1], lanes):
+            out[seg, c] = out[seg, c] / n
+
+
+@wp.kernel
+def gather_rows_kernel(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
+                       out: wp.array2d(dtype=Any)):
+    row, lane = wp.tid()
+    j = index[row]
+    if j >= wp.int64(0):
+        s = wp.int32(j)
+        for c in range(lane, out.shape[1], lanes):
+            out[row, c] = src[s, c]
+
+
+@wp.kernel
+def scatter_to_argmax_kernel(grad_out: wp.array2d(dtype=Any), argmax: wp.array2d(dtype=wp.int64), lanes: int,
+                             grad_src: wp.array2d(dtype=Any)):
+    """Each source row is the argmax of at most its own segment, so plain stores never collide."""
+    seg, lane = wp.tid()
+    for c in range(lane, grad_out.shape[1], lanes):
+        row = argmax[seg, c]
+        if row >= wp.int64(0):
+            grad_src[wp.int32(row), c] = grad_out[seg, c]
+
+
+def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, reduce: str
+                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """src float [P, C], index int64 [P] in [-1, M) -> (out [M, C], aux); see the reference."""
+    rows, channels = src.shape
+    lanes = wc.channel_lanes(src, channels)
+    go = rows > 0 and channels > 0
+    a_src, a_index = wc.arr(src), wc.arr(index)
+    if reduce in ("sum", "mean"):
+        out = torch.zeros((num_segments, channels), dtype=src.dtype, device=src.device)
+        if go:
+            wc.launch(add_rows, (rows, lanes), [a_src, a_index, lanes, wc.arr(out)], src)
+        if reduce == "sum":
+            return out, None
+        counts = torch.zeros(num_segments, dtype=src.dtype, device=src.device)
+        wc.launch(count_rows, rows, [a_index, wc.arr(counts)], src)
+        if num_segments and channels:
+            wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
+        return out, counts
+    if reduce == "max":
+        out = torch.full((num_segments, channels), float("-inf"), dtype=src.dtype, device=src.device)
+        argmax = torch.full((num_segments, channels), rows, dtype=torch.int64, device=src.device)
+        if go:
+            wc.launch(max_rows, (rows, lanes), [a_src, a_index, lanes, wc.arr(out)], src)
+            wc.launch(argmax_rows, (rows, lanes), [a_src, a_index, wc.arr(out), lanes, wc.arr(argmax)], src)
+        if num_segments and channels:
+            wc.launch(finish_max, (num_segments, lanes), [wc.arr(argmax), wp.int64(rows), lanes, wc.arr(out)], src)
+        return out, argmax
+    raise ValueError(f"reduce: expected one of sum, mean, max, got {reduce!r}")
+
+
+def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """out[n] = src[index[n]] (zero row where index < 0). src [M, C], index int64 [N] -> [N, C]."""
+    channels = src.shape[1]
+    out = torch.zeros((index.shape[0], channels), dtype=src.dtype, device=src.device)
+    if index.shape[0] and channels:
+        lanes = wc.channel_lanes(src, channels)
+        wc.launch(gather_rows_kernel, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(out)], src)
+    return out
+
+
+def scatter_to_argmax(grad_out: torch.Tensor, argmax: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """Gradient of max: grad_src[argmax[m, c], c] = grad_out[m, c]. -> [num_rows, C]."""
+    segments, channels = grad_out.shape
+    grad_src = torch.zeros((num_rows, channels), dtype=grad_out.dtype, device=grad_out.device)
+    if segments and channels:
+        lanes = wc.channel_lanes(grad_out, channels)
+        wc.launch(scatter_to_argmax_kernel, (segments, lanes),
+                  [wc.arr(grad_out), wc.arr(argmax), lanes, wc.arr(grad_src)], grad_out)
+    return grad_src

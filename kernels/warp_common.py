@@ -1,0 +1,210 @@
+"""Warp building blocks shared by the Warp backends: key hashing, an open-addressing hash set of int64
+keys, row gathers and small launch helpers."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from unilion.kernels import warp_runtime
+
+wp = warp_runtime.warp()
+
+EMPTY = wp.constant(wp.int64(-1))
+
+
+@wp.func
+def hash_slot(key: wp.int64, mask: wp.int64) -> wp.int64:
+    """Home slot of ``key`` in a table of ``mask + 1`` (a power of two) slots (murmur3 finaliser)."""
+    u = wp.uint64(key)
+    u = u ^ (u >> wp.uint64(33))
+    u = u * wp.uint64(0xFF51AFD7ED558CCD)
+    u = u ^ (u >> wp.uint64(33))
+    return wp.int64(u & wp.uint64(mask))
+
+
+# Bit tables are int32 tensors viewed as uint32 in Warp: bit arithmetic stays unsigned (no overflow).
+ONE = wp.constant(wp.uint32(1))
+
+
+@wp.func
+def popcount(word: wp.uint32) -> wp.int32:
+    """Set bits of a 32-bit word (SWAR)."""
+    v = word - ((word >> ONE) & wp.uint32(0x55555555))
+    v = (v & wp.uint32(0x33333333)) + ((v >> wp.uint32(2)) & wp.uint32(0x33333333))
+    v = (v + (v >> wp.uint32(4))) & wp.uint32(0x0F0F0F0F)
+    return wp.int32((v * wp.uint32(0x01010101)) >> wp.uint32(24))
+
+
+@wp.kernel
+def mark_bits(keys: wp.array(dtype=wp.int64), words: wp.array(dtype=wp.uint32)):
+    """Set bit ``key`` of the bitmap for every non-negative key."""
+    i = wp.tid()
+    key = keys[i]
+    if key >= wp.int64(0):
+        wp.atomic_or(words, wp.int32(key >> wp.int64(5)), ONE << wp.uint32(key & wp.int64(31)))
+
+
+@wp.kernel
+def word_popcounts(words: wp.array(dtype=wp.uint32), counts: wp.array(dtype=wp.int32)):
+    w = wp.tid()
+    counts[w] = popcount(words[w])
+
+
+@wp.kernel
+def emit_set_bits(words: wp.array(dtype=wp.uint32), offsets: wp.array(dtype=wp.int32),
+                  keys_out: wp.array(dtype=wp.int64)):
+    """Write the index of every set bit, in ascending order, from its word's offset on."""
+    w = wp.tid()
+    word = words[w]
+    position = offsets[w]
+    while word != wp.uint32(0):
+        lowest = word & (~word + ONE)
+        keys_out[position] = wp.int64(w) * wp.int64(32) + wp.int64(popcount(lowest - ONE))
+        position += 1
+        word = word ^ lowest
+
+
+@wp.func
+def bit_rank(key: wp.int64, words: wp.array(dtype=wp.uint32), offsets: wp.array(dtype=wp.int32)) -> wp.int64:
+    """Number of set bits below bit ``key`` (the rank of ``key`` among the set keys)."""
+    w = wp.int32(key >> wp.int64(5))
+    below = (ONE << wp.uint32(key & wp.int64(31))) - ONE
+    return wp.int64(offsets[w]) + wp.int64(popcount(words[w] & below))
+
+
+@wp.kernel
+def rank_by_bitmap(keys: wp.array(dtype=wp.int64), words: wp.array(dtype=wp.uint32),
+                   offsets: wp.array(dtype=wp.int32), inverse: wp.array(dtype=wp.int64),
+                   counts: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    key = keys[i]
+    if key >= wp.int64(0):
+        rank = bit_rank(key, words, offsets)
+        inverse[i] = rank
+        wp.atomic_add(counts, wp.int32(rank), 1)
+    else:
+        inverse[i] = wp.int64(-1)
+
+
+@wp.kernel
+def hash_insert(keys: wp.array(dtype=wp.int64), table: wp.array(dtype=wp.int64), mask: wp.int64,
+                slot_of: wp.array(dtype=wp.int64)):
+    """Insert every non-negative key (linear probing, CAS); slot_of[i] = its slot, or -1."""
+    i = wp.tid()
+    key = keys[i]
+    slot = wp.int64(-1)
+    if key >= wp.int64(0):
+        probe = hash_slot(key, mask)
+        while slot < wp.int64(0):
+            previous = wp.atomic_cas(table, probe, EMPTY, key)
+            if previous == EMPTY or previous == key:
+                slot = probe
+            else:
+                probe = (probe + wp.int64(1)) & mask
+    slot_of[i] = slot
+
+
+@wp.kernel
+def compact_table(table: wp.array(dtype=wp.int64), counter: wp.array(dtype=wp.int32),
+                  keys_out: wp.array(dtype=wp.int64), slots_out: wp.array(dtype=wp.int64)):
+    """Write each occupied slot's key and slot index to the next free output position."""
+    s = wp.tid()
+    key = table[s]
+    if key != EMPTY:
+        position = wp.atomic_add(counter, 0, 1)
+        keys_out[position] = key
+        slots_out[position] = wp.int64(s)
+
+
+@wp.kernel
+def rank_slots(sorted_slots: wp.array(dtype=wp.int64), rank_of_slot: wp.array(dtype=wp.int64)):
+    r = wp.tid()
+    rank_of_slot[sorted_slots[r]] = wp.int64(r)
+
+
+@wp.kernel
+def inverse_and_counts(slot_of: wp.array(dtype=wp.int64), rank_of_slot: wp.array(dtype=wp.int64),
+                       inverse: wp.array(dtype=wp.int64), counts: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    slot = slot_of[i]
+    if slot >= wp.int64(0):
+        rank = rank_of_slot[slot]
+        inverse[i] = rank
+        wp.atomic_add(counts, wp.int32(rank), 1)
+    else:
+        inverse[i] = wp.int64(-1)
+
+
+@wp.kernel
+def decode_keys(keys: wp.array(dtype=wp.int64), shape_xyz: wp.vec3l, coords: wp.array2d(dtype=wp.int32)):
+    """int64 key -> (b, z, y, x) int32 for a grid of shape_xyz = (X, Y, Z)."""
+    i = wp.tid()
+    key = keys[i]
+    x = key % shape_xyz[0]
+    rest = key / shape_xyz[0]
+    y = rest % shape_xyz[1]
+    rest = rest / shape_xyz[1]
+    coords[i, 3] = wp.int32(x)
+    coords[i, 2] = wp.int32(y)
+    coords[i, 1] = wp.int32(rest % shape_xyz[2])
+    coords[i, 0] = wp.int32(rest / shape_xyz[2])
+
+
+@wp.kernel
+def linear_keys(coords: wp.array2d(dtype=wp.int32), scale_xyz: wp.vec3l, shape_xyz: wp.vec3l,
+                keys: wp.array(dtype=wp.int64)):
+    """Key of (b, z // sz, y // sy, x // sx) on the grid shape_xyz = (X, Y, Z) (coords are >= 0)."""
+    i = wp.tid()
+    b = wp.int64(coords[i, 0])
+    z = wp.int64(coords[i, 1]) / scale_xyz[2]
+    y = wp.int64(coords[i, 2]) / scale_xyz[1]
+    x = wp.int64(coords[i, 3]) / scale_xyz[0]
+    keys[i] = ((b * shape_xyz[2] + z) * shape_xyz[1] + y) * shape_xyz[0] + x
+
+
+def launch(kernel: Any, dim: int, inputs: list[Any], like: torch.Tensor) -> None:
+    """Launch on ``like``'s device and current stream (skipped for an empty launch)."""
+    if dim == 0:
+        return
+    with warp_runtime.on_stream(like) as device:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=device)
+
+
+def exclusive_scan(values: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """Exclusive prefix sum of int32 ``values`` (Warp's scan) and the total."""
+    out = torch.empty_like(values)
+    if values.shape[0] == 0:
+        return out, 0
+    with warp_runtime.on_stream(values):
+        wp.utils.array_scan(arr(values), arr(out), inclusive=False)
+    return out, int(out[-1]) + int(values[-1])
+
+
+def arr(tensor: torch.Tensor, dtype: Any = None) -> Any:
+    return warp_runtime.array(tensor, dtype)
+
+
+def sort_pairs(keys: torch.Tensor, values: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stable radix sort of int64 ``keys`` (low ``bits`` bits) with int64 ``values``; returns new tensors."""
+    n = keys.shape[0]
+    if n == 0:
+        return keys.clone(), values.clone()
+    # Warp's radix sort needs scratch space of 2n in both arrays.
+    key_buffer = torch.empty(2 * n, dtype=torch.int64, device=keys.device)
+    value_buffer = torch.empty(2 * n, dtype=torch.int64, device=keys.device)
+    key_buffer[:n] = keys
+    value_buffer[:n] = values
+    with warp_runtime.on_stream(keys):
+        wp.utils.radix_sort_pairs(arr(key_buffer), arr(value_buffer), n, 0, bits)
+    return key_buffer[:n], value_buffer[:n]
+
+
+def channel_lanes(tensor: torch.Tensor, channels: int) -> int:
+    """Threads per row for row-wise kernels launched as (rows, lanes).
+
+    On the CPU Warp runs one thread, so one lane per row keeps the channel loop inside the kernel
+    (a tight loop the compiler can vectorise); on CUDA one lane per channel coalesces memory access.
+    """
+    return max(1, min(channels, 256)) if tensor.device.type == "cuda" else 1
