@@ -1,0 +1,20 @@
+"""Shared fixtures: every op test runs on every backend, and on CUDA too where a GPU is present."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from unilion.kernels import BACKENDS
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    return request.param
+
+
+@pytest.fixture(params=DEVICES)
+def device(request: pytest.FixtureRequest) -> torch.device:
+    return torch.device(request.param)
