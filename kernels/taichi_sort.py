@@ -14,16 +14,16 @@ from unilion.kernels import taichi_runtime
 
 RADIX_BITS = 8
 RADIX = 1 << RADIX_BITS
-# Tiles per launch: enough for load balance over the CPU's threads (or one GPU thread each), few enough that
-# the serial scan over RADIX * tiles entries stays cheap.
-_MIN_TILE = {"cpu": 4096, "cuda": 256}
-_MAX_TILES = {"cpu": 256, "cuda": 4096}
+# Each tile is one serial task (a CPU thread's work item, or one GPU thread): enough tiles to balance the
+# threads, few enough that the serial scan over RADIX * tiles entries stays cheap. On CUDA these serial parts
+# bound the speed.
+_MIN_TILE = 4096
+_MAX_TILES = 256
 
 
-def tiling(n: int, device: torch.device) -> tuple[int, int]:
+def tiling(n: int) -> tuple[int, int]:
     """(num_tiles, tile_size) of contiguous tiles covering ``n >= 1`` elements."""
-    kind = "cuda" if device.type == "cuda" else "cpu"
-    tile = max(_MIN_TILE[kind], -(-n // _MAX_TILES[kind]))
+    tile = max(_MIN_TILE, -(-n // _MAX_TILES))
     return -(-n // tile), tile
 
 
@@ -81,7 +81,7 @@ def radix_sort(keys: torch.Tensor, bits: int, values: torch.Tensor | None = None
     device = keys.device
     if n == 0:
         return torch.empty(0, dtype=torch.int64, device=device), torch.empty(0, dtype=torch.int64, device=device)
-    num_tiles, tile = tiling(n, device)
+    num_tiles, tile = tiling(n)
     counts = torch.empty((num_tiles, RADIX), dtype=torch.int32, device=device)
     offsets = torch.empty_like(counts)
     num_kept = torch.full((1,), n, dtype=torch.int64, device=device)
@@ -128,7 +128,7 @@ def exclusive_scan(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     out = torch.empty(n, dtype=torch.int64, device=values.device)
     if n == 0:
         return out, torch.zeros(1, dtype=torch.int64, device=values.device)
-    num_tiles, tile = tiling(n, values.device)
+    num_tiles, tile = tiling(n)
     tile_offsets = torch.empty(num_tiles + 1, dtype=torch.int64, device=values.device)
     with taichi_runtime.on_device(values):
         _exclusive_scan(values.contiguous(), out, tile_offsets, tile)

@@ -68,7 +68,7 @@ def unique_keys(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.T
     keys = keys.contiguous()
     max_key = torch.full((1,), -1, dtype=torch.int64, device=device)
     with taichi_runtime.on_device(keys):
-        _scan_keys(keys, inverse, max_key, tiling(n, device)[1])
+        _scan_keys(keys, inverse, max_key, tiling(n)[1])
     max_key = int(max_key)  # host sync: the sort's bit count
     if max_key < 0:
         return unique, inverse, counts
