@@ -1,0 +1,345 @@
+"""Warp selective scan (Mamba S6): forward and chunked-recompute backward, one source for CPU and CUDA.
+
+One Warp thread runs one channel (b, d) through the whole sequence with its N-state in registers (an
+N-vector). The forward saves the state at the start of every ``CHUNK`` steps; the backward walks the
+chunks in reverse, recomputes each chunk's states from its saved start (into thread-local storage, in
+sub-chunks of ``SUB`` steps) and runs the reverse recurrence over them. Memory: inputs, the
+(batch, dim, L / CHUNK, N) chunk states and the gradients; never the (batch, dim, L, N) state.
+
+CPU: Warp runs a launch on one thread, so a launch is split into contiguous shards of channels that run
+concurrently on a small thread pool (a Warp CPU launch releases the GIL). Shards hold whole (batch, group)
+blocks, so the dB/dC rows a shard accumulates into (Warp's CPU atomics are plain adds) are its own.
+Kernels are built per (N, dtype, device kind); float32 CPU kernels use a branch-free polynomial exp and
+are compiled with reassociation allowed so the N-wide state update vectorises.
+CUDA: channels are numbered batch-fastest, so the 32 threads of a warp accumulate dB/dC of 32 different
+batch rows (no same-address atomics inside a warp).
+
+Layout handed to the kernels: u, delta, z, out and their gradients flat over (batch, dim, L); A as
+(dim,) N-vectors; B, C transposed to (batch, groups, L) rows of N-vectors; D, delta_bias (dim,).
+"""
+
+# No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
+import concurrent.futures
+import functools
+import types
+from typing import Any
+
+import torch
+
+from unilion.kernels import warp_runtime
+
+CHUNK = 64           # steps between saved states (backward memory: L / CHUNK states per channel)
+SUB_CPU = 64         # steps recomputed into thread-local storage at a time (CPU: one sub-chunk per chunk)
+SUB_CUDA = 16        # smaller on CUDA: thread-local arrays live in (L1-cached) local memory
+
+_CPU_FLAGS = "-march=native -mreassociate -fno-signed-zeros -ffp-contract=fast"
+
+
+@functools.cache
+def _kernels(n: int, scalar_name: str, cuda: bool) -> types.SimpleNamespace:
+    """Forward and backward kernels for state size ``n``, scalar type ``float32``/``float64``, device kind."""
+    wp = warp_runtime.warp()
+    scalar = getattr(wp, scalar_name)
+    vec = wp.types.vector(length=n, dtype=scalar)
+    sub = SUB_CUDA if cuda else SUB_CPU
+    nsub = CHUNK // sub
+    sub_states = wp.types.matrix(shape=(nsub, n), dtype=scalar)
+    sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
+    sub_steps = wp.types.vector(length=sub, dtype=scalar)
+    poly_exp = scalar_name == "float32" and not cuda
+    options = {"enable_backward": False, "max_unroll": max(16, n)}
+    if not cuda:
+        options["cpu_compiler_flags"] = _CPU_FLAGS
+
+    @wp.func
+    def exp_poly(x: scalar) -> scalar:
+        # float32 exp without branches or libm calls (so it vectorises): Cody-Waite reduction by ln 2,
+        # degree-6 polynomial, scale by 2^k through the exponent bits. (No magic-number rounding: the
+        # module is compiled with reassociation, which would fold it away.)
+        x = wp.min(wp.max(x, scalar(-87.0)), scalar(88.0))
+        k = wp.floor(x * scalar(1.44269504088896341) + scalar(0.5))
+        r = x - k * scalar(0.693359375) + k * scalar(2.12194440e-4)
+        p = scalar(1.9875691500e-4)
+        p = p * r + scalar(1.3981999507e-3)
+        p = p * r + scalar(8.3334519073e-3)
+        p = p * r + scalar(4.1665795894e-2)
+        p = p * r + scalar(1.6666665459e-1)
+        p = p * r + scalar(5.0000001201e-1)
+        p = p * r * r + r + scalar(1.0)
+        bits = (wp.int32(k) + 127) << 23
+        return p * wp.cast(bits, scalar)
+
+    @wp.func
+    def exp1(x: scalar) -> scalar:
+        if wp.static(poly_exp):
+            return exp_poly(x)
+        return wp.exp(x)
+
+    @wp.func
+    def vexp(x: vec) -> vec:
+        r = vec()
+        for i in range(n):
+            r[i] = exp1(x[i])
+        return r
+
+    @wp.func
+    def sigmoid(x: scalar) -> scalar:
+        return scalar(1.0) / (scalar(1.0) + exp1(-x))
+
+    @wp.func
+    def softplus(x: scalar) -> scalar:
+        # torch's softplus (threshold 20) with an accurate log1p(e^x) = log(w) * e / (w - 1), w = 1 + e
+        e = exp1(wp.min(x, scalar(20.0)))
+        w = scalar(1.0) + e
+        lp = wp.where(w == scalar(1.0), e, wp.log(w) * e / (w - scalar(1.0)))
+        return wp.where(x > scalar(20.0), x, lp)
+
+    @wp.func
+    def channel(c: int, batch: int, dim: int, batch_major: int) -> wp.vec2i:
+        if batch_major != 0:
+            return wp.vec2i(c // dim, c % dim)
+        return wp.vec2i(c % batch, c // batch)
+
+    @wp.kernel(module="unique", module_options=options)
+    def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
+                     batch_major: int, use_softplus: int, has_z: int, save: int,
+                     u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
+                     Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
+                     z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
+                     out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec)):
+        bd = channel(wp.tid() + offset, batch, dim, batch_major)
+        b = bd[0]
+        d = bd[1]
+        row = b * dim + d
+        base = row * length
+        bc = (b * groups + d // group_size) * length
+        a = A[d]
+        dd = D[d]
+        db = bias[d]
+        h = vec()
+        nchunks = (length + CHUNK - 1) // CHUNK
+        for k in range(nchunks):
+            if save != 0:
+                states[row * nchunks + k] = h
+            for t in range(k * CHUNK, wp.min(k * CHUNK + CHUNK, length)):
+                dt = delta[base + t] + db
+                if use_softplus != 0:
+                    dt = softplus(dt)
+                ut = u[base + t]
+                h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
+                y = wp.dot(Ct[bc + t], h) + dd * ut
+                if has_z != 0:
+                    zt = z[base + t]
+                    y = y * zt * sigmoid(zt)
+                out[base + t] = y
+        last[row] = h
+
+    @wp.kernel(module="unique", module_options=options)
+    def scan_backward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
+                      batch_major: int, use_softplus: int, has_z: int, has_dlast: int,
+                      u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
+                      Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
+                      z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar), states: wp.array(dtype=vec),
+                      dout: wp.array(dtype=scalar), dlast: wp.array(dtype=vec),
+                      du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
+                      dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dA_rows: wp.array(dtype=vec),
+                      dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar)):
+        bd = channel(wp.tid() + offset, batch, dim, batch_major)
+        b = bd[0]
+        d = bd[1]
+        row = b * dim + d
+        base = row * length
+        bc = (b * groups + d // group_size) * length
+        a = A[d]
+        dd = D[d]
+        db = bias[d]
+        # carry = dL/dh_t flowing in from step t + 1 (through exp(delta A)) or from the last state
+        carry = vec()
+        if has_dlast != 0:
+            carry = dlast[row]
+        dA_acc = vec()
+        dD_acc = scalar(0.0)
+        dbias_acc = scalar(0.0)
+        starts = sub_states()
+        hs = sub_rows()
+        decays = sub_rows()
+        dts = sub_steps()
+        nchunks = (length + CHUNK - 1) // CHUNK
+        for kr in range(nchunks):
+            k = nchunks - 1 - kr
+            t0 = k * CHUNK
+            t1 = wp.min(t0 + CHUNK, length)
+            # pass 1: states at the sub-chunk starts, from the chunk's saved start state
+            h = states[row * nchunks + k]
+            for s in range(nsub):
+                starts[s] = h
+                if wp.static(nsub > 1):
+                    for t in range(t0 + s * sub, wp.min(t0 + s * sub + sub, t1)):
+                        dt = delta[base + t] + db
+                        if use_softplus != 0:
+                            dt = softplus(dt)
+                        h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
+            for sr in range(nsub):
+                s = nsub - 1 - sr
+                s0 = t0 + s * sub
+                s1 = wp.min(s0 + sub, t1)
+                # pass 2: recompute this sub-chunk's states, decays and deltas
+                h = starts[s]
+                for t in range(s0, s1):
+                    dt = delta[base + t] + db
+                    if use_softplus != 0:
+                        dt = softplus(dt)
+                    decay = vexp(dt * a)
+                    h = wp.cw_mul(decay, h) + (dt * u[base + t]) * Bt[bc + t]
+                    hs[t - s0] = h
+                    decays[t - s0] = decay
+                    dts[t - s0] = dt
+                # pass 3: reverse recurrence
+                for tr in range(s0, s1):
+                    t = s1 - 1 - (tr - s0)
+                    i = t - s0
+                    h = hs[i]
+                    dt = dts[i]
+                    ut = u[base + t]
+                    bt = Bt[bc + t]
+                    ct = Ct[bc + t]
+                    dy = dout[base + t]
+                    if has_z != 0:
+                        zt = z[base + t]
+                        sg = sigmoid(zt)
+                        y = wp.dot(ct, h) + dd * ut
+                        dz[base + t] = dy * y * sg * (scalar(1.0) + zt * (scalar(1.0) - sg))
+                        dy = dy * zt * sg
+                    g = carry + dy * ct
+                    wp.atomic_add(dCt, bc + t, dy * h)
+                    dtu = dt * ut
+                    wp.atomic_add(dBt, bc + t, dtu * g)
+                    gb = wp.dot(g, bt)
+                    # exp(delta A) * h_{t-1} = h_t - delta u B_t: the decay term without h_{t-1}
+                    ga = wp.cw_mul(g, h - dtu * bt)
+                    dA_acc = dA_acc + dt * ga
+                    ddt = ut * gb + wp.dot(ga, a)
+                    du[base + t] = dy * dd + dt * gb
+                    dD_acc += dy * ut
+                    if use_softplus != 0:
+                        ddt = ddt * sigmoid(delta[base + t] + db)
+                    ddelta[base + t] = ddt
+                    dbias_acc += ddt
+                    carry = wp.cw_mul(decays[i], g)
+        dA_rows[row] = dA_acc
+        dD_rows[row] = dD_acc
+        dbias_rows[row] = dbias_acc
+
+    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, vec=vec)
+
+
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _cpu_pool() -> concurrent.futures.ThreadPoolExecutor:
+    global _pool
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
+                                                      thread_name_prefix="unilion-warp")
+    return _pool
+
+
+def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.Tensor) -> None:
+    """Launch ``kernel`` over channels [0, count); its first input is the channel offset.
+
+    On CPU the range is cut into shards of whole ``unit``-channel blocks run concurrently."""
+    if count == 0:
+        return
+    wp = warp_runtime.warp()
+    with warp_runtime.on_stream(like) as device:
+        if like.device.type == "cuda":
+            wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
+            return
+        units = count // unit
+        shards = min(torch.get_num_threads(), units)
+        if shards <= 1:
+            wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
+            return
+        wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
+        bounds = [unit * (units * i // shards) for i in range(shards + 1)]
+        futures = [_cpu_pool().submit(wp.launch, kernel, dim=hi - lo, inputs=[lo, *inputs], device=device)
+                   for lo, hi in zip(bounds[:-1], bounds[1:])]
+        for f in futures:
+            f.result()
+
+
+def _rows(t: torch.Tensor, vec: Any) -> Any:
+    """A contiguous (..., N) tensor as a flat Warp array of N-vectors."""
+    return warp_runtime.array(t.reshape(-1, t.shape[-1]), dtype=vec)
+
+
+def _flat(t: torch.Tensor) -> Any:
+    return warp_runtime.array(t.reshape(-1))
+
+
+def _common(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None,
+            z: torch.Tensor | None, delta_bias: torch.Tensor | None) -> tuple[Any, ...]:
+    batch, dim, length = u.shape
+    groups, n = B.shape[1], A.shape[1]
+    cuda = u.device.type == "cuda"
+    ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda)
+    zeros = u.new_zeros(dim)
+    Bt = B.transpose(-1, -2).contiguous()
+    Ct = C.transpose(-1, -2).contiguous()
+    sizes = [batch, dim, length, dim // groups, groups, 0 if cuda else 1]
+    arrays = [_flat(u), None, _rows(A, ks.vec), _rows(Bt, ks.vec), _rows(Ct, ks.vec),
+              _flat(zeros if D is None else D), _flat(u if z is None else z),
+              _flat(zeros if delta_bias is None else delta_bias)]
+    return ks, sizes, arrays
+
+
+def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
+            D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
+            delta_softplus: bool, save_for_backward: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, L/CHUNK, N) or None).
+
+    Inputs as in ``reference`` (contiguous, float32 or float64, B/C 4-D)."""
+    batch, dim, length = u.shape
+    n = A.shape[1]
+    ks, sizes, arrays = _common(u, A, B, C, D, z, delta_bias)
+    arrays[1] = _flat(delta)
+    out = torch.empty_like(u)
+    last = u.new_zeros(batch, dim, n)
+    nchunks = -(-length // CHUNK)
+    states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
+    flags = [int(delta_softplus), int(z is not None), int(save_for_backward)]
+    _launch(ks.forward, batch * dim, dim // B.shape[1],
+            [*sizes, *flags, *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
+    return out, last, states if save_for_backward else None
+
+
+def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
+             A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None,
+             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None
+             ) -> tuple[torch.Tensor | None, ...]:
+    """-> (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias), None where the input is None.
+
+    ``saved``: the chunk states from ``forward``; ``grad_last``: gradient of the last state, or None."""
+    batch, dim, length = u.shape
+    groups, n = B.shape[1], A.shape[1]
+    if saved is None:
+        saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True)[2]
+    ks, sizes, arrays = _common(u, A, B, C, D, z, delta_bias)
+    arrays[1] = _flat(delta)
+    du = torch.empty_like(u)
+    ddelta = torch.empty_like(u)
+    dz = torch.empty_like(u) if z is not None else u.new_empty(0)
+    dBt = u.new_zeros(batch, groups, length, n)
+    dCt = u.new_zeros(batch, groups, length, n)
+    dA_rows = u.new_empty(batch, dim, n)
+    dD_rows = u.new_empty(batch, dim)
+    dbias_rows = u.new_empty(batch, dim)
+    dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
+    flags = [int(delta_softplus), int(z is not None), int(grad_last is not None)]
+    _launch(ks.backward, batch * dim, dim // groups,
+            [*sizes, *flags, *arrays, _rows(saved, ks.vec), _flat(grad_out.contiguous()), _rows(dlast, ks.vec),
+             _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _rows(dA_rows, ks.vec),
+             _flat(dD_rows), _flat(dbias_rows)], u)
+    return (du, ddelta, dA_rows.sum(0), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
+            dD_rows.sum(0) if D is not None else None, dz if z is not None else None,
+            dbias_rows.sum(0) if delta_bias is not None else None)
