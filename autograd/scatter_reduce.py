@@ -34,7 +34,8 @@ def check_index(name: str, index: torch.Tensor, length: int, upper: int, device:
 class SegmentReduce(torch.autograd.Function):
     @staticmethod
     def forward(ctx, src: torch.Tensor, index: torch.Tensor, num_segments: int, reduce: str, backend: str):
-        out, aux = kernel("scatter_reduce", "segment_reduce", backend)(src, index, num_segments, reduce)
+        # detach: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
+        out, aux = kernel("scatter_reduce", "segment_reduce", backend)(src.detach(), index, num_segments, reduce)
         ctx.reduce, ctx.backend, ctx.num_rows = reduce, backend, src.shape[0]
         ctx.save_for_backward(index, aux if aux is not None else index.new_empty(0))
         if aux is not None:
@@ -60,7 +61,7 @@ class GatherRows(torch.autograd.Function):
     def forward(ctx, src: torch.Tensor, index: torch.Tensor, backend: str):
         ctx.backend, ctx.num_rows = backend, src.shape[0]
         ctx.save_for_backward(index)
-        return kernel("scatter_reduce", "gather_rows", backend)(src, index)
+        return kernel("scatter_reduce", "gather_rows", backend)(src.detach(), index)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
