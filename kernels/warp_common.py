@@ -208,3 +208,17 @@ def channel_lanes(tensor: torch.Tensor, channels: int) -> int:
     (a tight loop the compiler can vectorise); on CUDA one lane per channel coalesces memory access.
     """
     return max(1, min(channels, 256)) if tensor.device.type == "cuda" else 1
+
+
+def row_vectors(tensor: torch.Tensor) -> tuple[Any, int]:
+    """View a contiguous float [R, C] tensor as a Warp [R, C / k] array of k-vectors, and k.
+
+    Row copies and sums then move 16 bytes per element (vec4 float32 / vec2 float64) where C allows,
+    which is what makes them memory-bound rather than loop-bound on the single-threaded Warp CPU path.
+    """
+    rows, channels = tensor.shape
+    width = 16 // tensor.element_size()
+    if width > 1 and channels % width == 0:
+        vector = {4: wp.vec4, 2: wp.vec2d}[width]
+        return arr(tensor.view(rows, channels // width, width), vector), width
+    return arr(tensor), 1

@@ -109,7 +109,10 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
     if reduce in ("sum", "mean"):
         out = torch.zeros((num_segments, channels), dtype=src.dtype, device=src.device)
         if go:
-            wc.launch(add_rows, (rows, lanes), [a_src, a_index, lanes, wc.arr(out)], src)
+            src_vectors, width = wc.row_vectors(src)
+            vector_lanes = wc.channel_lanes(src, channels // width)
+            wc.launch(add_rows, (rows, vector_lanes), [src_vectors, a_index, vector_lanes, wc.row_vectors(out)[0]],
+                      src)
         if reduce == "sum":
             return out, None
         counts = torch.zeros(num_segments, dtype=src.dtype, device=src.device)
@@ -134,8 +137,10 @@ def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     channels = src.shape[1]
     out = torch.zeros((index.shape[0], channels), dtype=src.dtype, device=src.device)
     if index.shape[0] and channels:
-        lanes = wc.channel_lanes(src, channels)
-        wc.launch(gather_rows_kernel, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(out)], src)
+        src_vectors, width = wc.row_vectors(src)
+        lanes = wc.channel_lanes(src, channels // width)
+        wc.launch(gather_rows_kernel, (index.shape[0], lanes),
+                  [src_vectors, wc.arr(index), lanes, wc.row_vectors(out)[0]], src)
     return out
 
 
