@@ -4,9 +4,9 @@ Same algorithm and layout as ``warp.py`` (see there): one loop iteration runs on
 the sequence with its N-state in registers; the forward saves the state every ``CHUNK`` steps, the backward
 recomputes each chunk from its saved start into scratch rows and runs the reverse recurrence.
 
-The backward's outer parallel loop runs over *workers*, each taking a contiguous run of whole
-(batch, group) channel blocks, so its scratch rows are per worker and the dB/dC rows it accumulates into
-are its own (plain adds, no atomics). On CUDA every channel is its own worker and dB/dC use atomics.
+The parallel loop runs over channels. On the CPU the backward's scratch rows and its dB/dC partial sums
+are per thread (``ti.global_thread_idx()``), so accumulating is plain adds; the partials are summed
+afterwards. On CUDA the scratch rows are per channel and dB/dC accumulate with atomics.
 """
 
 # No ``from __future__ import annotations``: Taichi reads kernel annotations as objects.
@@ -112,90 +112,89 @@ def _forward(n: ti.template(), dt: ti.template(), batch: ti.i32, dim: ti.i32, le
 
 
 @ti.kernel
-def _backward(n: ti.template(), dt: ti.template(), cuda: ti.template(), workers: ti.i32, unit: ti.i32, batch: ti.i32,
-              dim: ti.i32, length: ti.i32, group_size: ti.i32, groups: ti.i32, use_softplus: ti.i32,
-              has_z: ti.i32, has_dlast: ti.i32,
+def _backward(n: ti.template(), dt: ti.template(), cuda: ti.template(), batch: ti.i32, dim: ti.i32,
+              length: ti.i32, group_size: ti.i32, groups: ti.i32, use_softplus: ti.i32, has_z: ti.i32,
+              has_dlast: ti.i32,
               u: ti.types.ndarray(ndim=1), delta: ti.types.ndarray(ndim=1), A: ti.types.ndarray(ndim=2),
               Bt: ti.types.ndarray(ndim=2), Ct: ti.types.ndarray(ndim=2), D: ti.types.ndarray(ndim=1),
               z: ti.types.ndarray(ndim=1), bias: ti.types.ndarray(ndim=1), states: ti.types.ndarray(ndim=2),
               dout: ti.types.ndarray(ndim=1), dlast: ti.types.ndarray(ndim=2),
               hs: ti.types.ndarray(ndim=3), decays: ti.types.ndarray(ndim=3), dts: ti.types.ndarray(ndim=2),
               du: ti.types.ndarray(ndim=1), ddelta: ti.types.ndarray(ndim=1), dz: ti.types.ndarray(ndim=1),
-              dBt: ti.types.ndarray(ndim=2), dCt: ti.types.ndarray(ndim=2), dA_rows: ti.types.ndarray(ndim=2),
+              dBt: ti.types.ndarray(ndim=3), dCt: ti.types.ndarray(ndim=3), dA_rows: ti.types.ndarray(ndim=2),
               dD_rows: ti.types.ndarray(ndim=1), dbias_rows: ti.types.ndarray(ndim=1)):
-    blocks = batch * dim // unit
-    for w in range(workers):
-        # worker w takes the unit-channel blocks [w * blocks / workers, (w + 1) * blocks / workers)
-        first = (w * blocks // workers) * unit
-        stop = ((w + 1) * blocks // workers) * unit
-        for row in range(first, stop):
-            b = row // dim
-            d = row % dim
-            base = row * length
-            bc = (b * groups + d // group_size) * length
-            a = _row(A, d, n)
-            dd = D[d]
-            db = bias[d]
-            carry = ti.Vector.zero(dt, n)
-            if has_dlast != 0:
-                carry = _row(dlast, row, n)
-            dA_acc = ti.Vector.zero(dt, n)
-            dD_acc = ti.cast(0, dt)
-            dbias_acc = ti.cast(0, dt)
-            nchunks = (length + CHUNK - 1) // CHUNK
-            for kr in range(nchunks):
-                k = nchunks - 1 - kr
-                t0 = k * CHUNK
-                t1 = ti.min(t0 + CHUNK, length)
-                h = _row(states, row * nchunks + k, n)
-                for t in range(t0, t1):
-                    step = _delta(delta, base + t, db, use_softplus, dt)
-                    decay = ti.Vector([_exp(step * a[j], dt) for j in ti.static(range(n))])
-                    h = decay * h + (step * u[base + t]) * _row(Bt, bc + t, n)
-                    for j in ti.static(range(n)):
-                        hs[w, t - t0, j] = h[j]
-                        decays[w, t - t0, j] = decay[j]
-                    dts[w, t - t0] = step
-                for tr in range(t0, t1):
-                    t = t1 - 1 - (tr - t0)
-                    i = t - t0
-                    h = _row_of(hs, w, i, n)
-                    step = dts[w, i]
-                    ut = u[base + t]
-                    bt = _row(Bt, bc + t, n)
-                    ct = _row(Ct, bc + t, n)
-                    dy = dout[base + t]
-                    if has_z != 0:
-                        zt = z[base + t]
-                        sg = _sigmoid(zt, dt)
-                        y = ct.dot(h) + dd * ut
-                        dz[base + t] = dy * y * sg * (1.0 + zt * (1.0 - sg))
-                        dy = dy * zt * sg
-                    g = carry + dy * ct
-                    dtu = step * ut
-                    for j in ti.static(range(n)):
-                        if ti.static(cuda):
-                            ti.atomic_add(dCt[bc + t, j], dy * h[j])
-                            ti.atomic_add(dBt[bc + t, j], dtu * g[j])
-                        else:
-                            dCt[bc + t, j] = dCt[bc + t, j] + dy * h[j]
-                            dBt[bc + t, j] = dBt[bc + t, j] + dtu * g[j]
-                    gb = g.dot(bt)
-                    # exp(delta A) * h_{t-1} = h_t - delta u B_t: the decay term without h_{t-1}
-                    ga = g * (h - dtu * bt)
-                    dA_acc += step * ga
-                    ddt = ut * gb + ga.dot(a)
-                    du[base + t] = dy * dd + step * gb
-                    dD_acc += dy * ut
-                    if use_softplus != 0:
-                        ddt = ddt * _sigmoid(delta[base + t] + db, dt)
-                    ddelta[base + t] = ddt
-                    dbias_acc += ddt
-                    carry = _row_of(decays, w, i, n) * g
-            for j in ti.static(range(n)):
-                dA_rows[row, j] = dA_acc[j]
-            dD_rows[row] = dD_acc
-            dbias_rows[row] = dbias_acc
+    for row in range(batch * dim):
+        # w: this row's slot in the scratch rows and, on the CPU, in the per-thread dB/dC partial sums
+        w = row
+        if ti.static(not cuda):
+            w = ti.global_thread_idx()
+        b = row // dim
+        d = row % dim
+        base = row * length
+        bc = (b * groups + d // group_size) * length
+        a = _row(A, d, n)
+        dd = D[d]
+        db = bias[d]
+        carry = ti.Vector.zero(dt, n)
+        if has_dlast != 0:
+            carry = _row(dlast, row, n)
+        dA_acc = ti.Vector.zero(dt, n)
+        dD_acc = ti.cast(0, dt)
+        dbias_acc = ti.cast(0, dt)
+        nchunks = (length + CHUNK - 1) // CHUNK
+        for kr in range(nchunks):
+            k = nchunks - 1 - kr
+            t0 = k * CHUNK
+            t1 = ti.min(t0 + CHUNK, length)
+            h = _row(states, row * nchunks + k, n)
+            for t in range(t0, t1):
+                step = _delta(delta, base + t, db, use_softplus, dt)
+                decay = ti.Vector([_exp(step * a[j], dt) for j in ti.static(range(n))])
+                h = decay * h + (step * u[base + t]) * _row(Bt, bc + t, n)
+                for j in ti.static(range(n)):
+                    hs[w, t - t0, j] = h[j]
+                    decays[w, t - t0, j] = decay[j]
+                dts[w, t - t0] = step
+            for tr in range(t0, t1):
+                t = t1 - 1 - (tr - t0)
+                i = t - t0
+                h = _row_of(hs, w, i, n)
+                step = dts[w, i]
+                ut = u[base + t]
+                bt = _row(Bt, bc + t, n)
+                ct = _row(Ct, bc + t, n)
+                dy = dout[base + t]
+                if has_z != 0:
+                    zt = z[base + t]
+                    sg = _sigmoid(zt, dt)
+                    y = ct.dot(h) + dd * ut
+                    dz[base + t] = dy * y * sg * (1.0 + zt * (1.0 - sg))
+                    dy = dy * zt * sg
+                g = carry + dy * ct
+                dtu = step * ut
+                for j in ti.static(range(n)):
+                    if ti.static(cuda):
+                        ti.atomic_add(dCt[0, bc + t, j], dy * h[j])
+                        ti.atomic_add(dBt[0, bc + t, j], dtu * g[j])
+                    else:  # this thread's own partial sums: plain adds
+                        dCt[w, bc + t, j] = dCt[w, bc + t, j] + dy * h[j]
+                        dBt[w, bc + t, j] = dBt[w, bc + t, j] + dtu * g[j]
+                gb = g.dot(bt)
+                # exp(delta A) * h_{t-1} = h_t - delta u B_t: the decay term without h_{t-1}
+                ga = g * (h - dtu * bt)
+                dA_acc += step * ga
+                ddt = ut * gb + ga.dot(a)
+                du[base + t] = dy * dd + step * gb
+                dD_acc += dy * ut
+                if use_softplus != 0:
+                    ddt = ddt * _sigmoid(delta[base + t] + db, dt)
+                ddelta[base + t] = ddt
+                dbias_acc += ddt
+                carry = _row_of(decays, w, i, n) * g
+        for j in ti.static(range(n)):
+            dA_rows[row, j] = dA_acc[j]
+        dD_rows[row] = dD_acc
+        dbias_rows[row] = dbias_acc
 
 
 @ti.func
@@ -207,8 +206,8 @@ def _dtype(t: torch.Tensor):
     return ti.f64 if t.dtype == torch.float64 else ti.f32
 
 
-def _cpu_workers() -> int:
-    return max(1, torch.get_num_threads())
+def _cpu_threads() -> int:
+    return max(1, ti.lang.impl.current_cfg().cpu_max_num_threads)
 
 
 def _inputs(u, A, B, C, D, z, delta_bias):
@@ -253,28 +252,30 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     du = torch.empty_like(u)
     ddelta = torch.empty_like(u)
     dz = torch.empty_like(u) if z is not None else u.new_empty(1)
-    dBt = u.new_zeros(batch, groups, length, n)
-    dCt = u.new_zeros(batch, groups, length, n)
     dA_rows = u.new_zeros(batch, dim, n)
     dD_rows = u.new_zeros(batch, dim)
     dbias_rows = u.new_zeros(batch, dim)
-    if batch * dim > 0:
-        cuda = u.device.type == "cuda"
-        # CPU: a few workers of whole (batch, group) blocks; CUDA: one channel per worker
-        unit = 1 if cuda else dim // groups
-        workers = batch * dim if cuda else min(_cpu_workers(), batch * groups)
-        rows = CHUNK if length >= CHUNK else max(length, 1)
-        hs = u.new_empty(workers, rows, n)
-        decays = u.new_empty(workers, rows, n)
-        dts = u.new_empty(workers, rows)
-        dlast = grad_last.reshape(-1, n).contiguous() if grad_last is not None else u.new_zeros(1, n)
-        with taichi_runtime.on_device(u):
+    cuda = u.device.type == "cuda"
+    with taichi_runtime.on_device(u):
+        # CPU: scratch rows and dB/dC partial sums per thread; CUDA: scratch per channel, dB/dC by atomics
+        slots = batch * dim if cuda else _cpu_threads()
+        partials = 1 if cuda else slots
+        dBt = u.new_zeros(partials, batch * groups * length, n)
+        dCt = u.new_zeros(partials, batch * groups * length, n)
+        if batch * dim > 0:
+            rows = min(CHUNK, max(length, 1))
+            hs = u.new_empty(slots, rows, n)
+            decays = u.new_empty(slots, rows, n)
+            dts = u.new_empty(slots, rows)
+            dlast = grad_last.reshape(-1, n).contiguous() if grad_last is not None else u.new_zeros(1, n)
             A_, Bt, Ct, D_, z_, bias = _inputs(u, A, B, C, D, z, delta_bias)
-            _backward(n, _dtype(u), cuda, workers, unit, batch, dim, length, dim // groups, groups, int(delta_softplus),
+            _backward(n, _dtype(u), cuda, batch, dim, length, dim // groups, groups, int(delta_softplus),
                       int(z is not None), int(grad_last is not None), u.reshape(-1), delta.reshape(-1), A_, Bt, Ct,
                       D_, z_, bias, saved.reshape(-1, n), grad_out.contiguous().reshape(-1), dlast, hs, decays, dts,
-                      du.reshape(-1), ddelta.reshape(-1), dz.reshape(-1), dBt.reshape(-1, n), dCt.reshape(-1, n),
-                      dA_rows.reshape(-1, n), dD_rows.reshape(-1), dbias_rows.reshape(-1))
+                      du.reshape(-1), ddelta.reshape(-1), dz.reshape(-1), dBt, dCt, dA_rows.reshape(-1, n),
+                      dD_rows.reshape(-1), dbias_rows.reshape(-1))
+    dBt = dBt.sum(0).view(batch, groups, length, n)
+    dCt = dCt.sum(0).view(batch, groups, length, n)
     return (du, ddelta, dA_rows.sum(0), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum(0) if D is not None else None, dz if z is not None else None,
             dbias_rows.sum(0) if delta_bias is not None else None)

@@ -4,15 +4,16 @@ One Warp thread runs one channel (b, d) through the whole sequence with its N-st
 N-vector). The forward saves the state at the start of every ``CHUNK`` steps; the backward walks the
 chunks in reverse, recomputes each chunk's states from its saved start (into thread-local storage, in
 sub-chunks of ``SUB`` steps) and runs the reverse recurrence over them. Memory: inputs, the
-(batch, dim, L / CHUNK, N) chunk states and the gradients; never the (batch, dim, L, N) state.
+(batch, dim, L / CHUNK, N) chunk states and the gradients; never the (batch, dim, L, N) state. The
+pointwise parts (bias + softplus of delta, the silu(z) gate and their derivatives) are fused in.
 
 CPU: Warp runs a launch on one thread, so a launch is split into contiguous shards of channels that run
 concurrently on a small thread pool (a Warp CPU launch releases the GIL). Shards hold whole (batch, group)
 blocks, so the dB/dC rows a shard accumulates into (Warp's CPU atomics are plain adds) are its own.
-Kernels are built per (N, dtype, device kind); float32 CPU kernels use a branch-free polynomial exp and
-are compiled with reassociation allowed so the N-wide state update vectorises.
-CUDA: channels are numbered batch-fastest, so the 32 threads of a warp accumulate dB/dC of 32 different
-batch rows (no same-address atomics inside a warp).
+float32 CPU kernels vectorise: the N-wide state update (branch-free polynomial exp, compiled with
+reassociation so the C.h reduction vectorises too) and, ``TIME_CPU`` steps at a time, the pointwise
+softplus/sigmoid/silu over time. CUDA: the time block is one step; channels are numbered batch-fastest,
+so the 32 threads of a warp accumulate dB/dC into 32 different batch rows (no same-address atomics).
 
 Layout handed to the kernels: u, delta, z, out and their gradients flat over (batch, dim, L); A as
 (dim,) N-vectors; B, C transposed to (batch, groups, L) rows of N-vectors; D, delta_bias (dim,).
@@ -32,12 +33,13 @@ CHUNK = 64           # steps between saved states (backward memory: L / CHUNK st
 SUB_CPU = 64         # steps recomputed into thread-local storage at a time (CPU: one sub-chunk per chunk)
 SUB_CUDA = 16        # smaller on CUDA: thread-local arrays live in (L1-cached) local memory
 
-_CPU_FLAGS = "-march=native -mreassociate -fno-signed-zeros -ffp-contract=fast"
+_CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-zeros -ffp-contract=fast"
 
 
 @functools.cache
-def _kernels(n: int, scalar_name: str, cuda: bool) -> types.SimpleNamespace:
-    """Forward and backward kernels for state size ``n``, scalar type ``float32``/``float64``, device kind."""
+def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool) -> types.SimpleNamespace:
+    """Forward and backward kernels for state size ``n``, scalar type ``float32``/``float64``, device kind,
+    and whether the output is gated by silu(z)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -45,13 +47,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool) -> types.SimpleNamespace:
     nsub = CHUNK // sub
     sub_states = wp.types.matrix(shape=(nsub, n), dtype=scalar)
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
-    sub_steps = wp.types.vector(length=sub, dtype=scalar)
-    poly_exp = scalar_name == "float32" and not cuda
+    chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
+    poly = scalar_name == "float32" and not cuda
     options = {"enable_backward": False, "max_unroll": max(16, n)}
     if not cuda:
         options["cpu_compiler_flags"] = _CPU_FLAGS
+    one = scalar(1.0)
+    zero = scalar(0.0)
 
-    @wp.func
+    @wp.func(inline=True)
     def exp_poly(x: scalar) -> scalar:
         # float32 exp without branches or libm calls (so it vectorises): Cody-Waite reduction by ln 2,
         # degree-6 polynomial, scale by 2^k through the exponent bits. (No magic-number rounding: the
@@ -65,78 +69,127 @@ def _kernels(n: int, scalar_name: str, cuda: bool) -> types.SimpleNamespace:
         p = p * r + scalar(4.1665795894e-2)
         p = p * r + scalar(1.6666665459e-1)
         p = p * r + scalar(5.0000001201e-1)
-        p = p * r * r + r + scalar(1.0)
-        bits = (wp.int32(k) + 127) << 23
-        return p * wp.cast(bits, scalar)
+        p = p * r * r + r + one
+        return p * wp.cast((wp.int32(k) + 127) << 23, scalar)
 
-    @wp.func
+    @wp.func(inline=True)
     def exp1(x: scalar) -> scalar:
-        if wp.static(poly_exp):
+        if wp.static(poly):
             return exp_poly(x)
         return wp.exp(x)
 
-    @wp.func
+    @wp.func(inline=True)
+    def softplus1(x: scalar) -> scalar:
+        # torch's softplus (threshold 20). Vectorisable form: max(x, 0) + log1p(e), e = exp(-|x|), with
+        # log1p(e) = 2 atanh(s), s = e / (2 + e) <= 1/3, as an odd series in s (error < 2e-8 relative).
+        if wp.static(poly):
+            e = exp_poly(-wp.abs(x))
+            s = e / (scalar(2.0) + e)
+            s2 = s * s
+            p = scalar(1.0 / 13.0)
+            p = p * s2 + scalar(1.0 / 11.0)
+            p = p * s2 + scalar(1.0 / 9.0)
+            p = p * s2 + scalar(1.0 / 7.0)
+            p = p * s2 + scalar(1.0 / 5.0)
+            p = p * s2 + scalar(1.0 / 3.0)
+            p = p * s2 + one
+            return wp.max(x, zero) + scalar(2.0) * s * p
+        e = wp.exp(wp.min(x, scalar(20.0)))
+        w = one + e
+        lp = wp.where(w == one, e, wp.log(w) * e / (w - one))  # accurate log1p(e)
+        return wp.where(x > scalar(20.0), x, lp)
+
+    @wp.func(inline=True)
+    def sigmoid1(x: scalar) -> scalar:
+        return one / (one + exp1(-x))
+
+    @wp.func(inline=True)
     def vexp(x: vec) -> vec:
         r = vec()
         for i in range(n):
             r[i] = exp1(x[i])
         return r
 
-    @wp.func
-    def sigmoid(x: scalar) -> scalar:
-        return scalar(1.0) / (scalar(1.0) + exp1(-x))
-
-    @wp.func
-    def softplus(x: scalar) -> scalar:
-        # torch's softplus (threshold 20) with an accurate log1p(e^x) = log(w) * e / (w - 1), w = 1 + e
-        e = exp1(wp.min(x, scalar(20.0)))
-        w = scalar(1.0) + e
-        lp = wp.where(w == scalar(1.0), e, wp.log(w) * e / (w - scalar(1.0)))
-        return wp.where(x > scalar(20.0), x, lp)
-
-    @wp.func
+    @wp.func(inline=True)
     def channel(c: int, batch: int, dim: int, batch_major: int) -> wp.vec2i:
         if batch_major != 0:
             return wp.vec2i(c // dim, c % dim)
         return wp.vec2i(c % batch, c // batch)
 
+    # Pointwise maps over a chunk's steps. Loops over time, not over the state: they vectorise. (Warp
+    # passes vectors by value, so each returns its result.)
+    @wp.func(inline=True)
+    def load_chunk(arr: wp.array(dtype=scalar), base: int, t0: int, t1: int, shift: scalar) -> chunk_steps:
+        r = chunk_steps()
+        for i in range(t1 - t0):
+            r[i] = arr[base + t0 + i] + shift
+        return r
+
+    @wp.func(inline=True)
+    def map_softplus(x: chunk_steps) -> chunk_steps:
+        for i in range(CHUNK):
+            x[i] = softplus1(x[i])
+        return x
+
+    @wp.func(inline=True)
+    def map_sigmoid(x: chunk_steps) -> chunk_steps:
+        for i in range(CHUNK):
+            x[i] = sigmoid1(x[i])
+        return x
+
+    @wp.func(inline=True)
+    def map_silu(x: chunk_steps) -> chunk_steps:
+        for i in range(CHUNK):
+            x[i] = x[i] * sigmoid1(x[i])
+        return x
+
+    @wp.func(inline=True)
+    def map_dsilu(x: chunk_steps) -> chunk_steps:
+        for i in range(CHUNK):
+            sg = sigmoid1(x[i])
+            x[i] = sg * (one + x[i] * (one - sg))
+        return x
+
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
-                     batch_major: int, use_softplus: int, has_z: int, save: int,
+                     batch_major: int, use_softplus: int, save: int,
                      u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                      Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                      z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
                      out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec)):
         bd = channel(wp.tid() + offset, batch, dim, batch_major)
-        b = bd[0]
-        d = bd[1]
-        row = b * dim + d
+        row = bd[0] * dim + bd[1]
         base = row * length
-        bc = (b * groups + d // group_size) * length
-        a = A[d]
-        dd = D[d]
-        db = bias[d]
+        bc = (bd[0] * groups + bd[1] // group_size) * length
+        a = A[bd[1]]
+        dd = D[bd[1]]
+        db = bias[bd[1]]
         h = vec()
+        gates = chunk_steps()
         nchunks = (length + CHUNK - 1) // CHUNK
         for k in range(nchunks):
             if save != 0:
                 states[row * nchunks + k] = h
-            for t in range(k * CHUNK, wp.min(k * CHUNK + CHUNK, length)):
-                dt = delta[base + t] + db
-                if use_softplus != 0:
-                    dt = softplus(dt)
+            t0 = k * CHUNK
+            t1 = wp.min(t0 + CHUNK, length)
+            dts = load_chunk(delta, base, t0, t1, db)
+            if use_softplus != 0:
+                dts = map_softplus(dts)
+            if wp.static(gated):
+                gates = map_silu(load_chunk(z, base, t0, t1, zero))
+            for t in range(t0, t1):
+                dt = dts[t - t0]
                 ut = u[base + t]
                 h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
                 y = wp.dot(Ct[bc + t], h) + dd * ut
-                if has_z != 0:
-                    zt = z[base + t]
-                    y = y * zt * sigmoid(zt)
+                if wp.static(gated):
+                    y = y * gates[t - t0]
                 out[base + t] = y
         last[row] = h
 
     @wp.kernel(module="unique", module_options=options)
     def scan_backward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
-                      batch_major: int, use_softplus: int, has_z: int, has_dlast: int,
+                      batch_major: int, use_softplus: int, has_dlast: int,
                       u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                       Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                       z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar), states: wp.array(dtype=vec),
@@ -145,87 +198,87 @@ def _kernels(n: int, scalar_name: str, cuda: bool) -> types.SimpleNamespace:
                       dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dA_rows: wp.array(dtype=vec),
                       dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar)):
         bd = channel(wp.tid() + offset, batch, dim, batch_major)
-        b = bd[0]
-        d = bd[1]
-        row = b * dim + d
+        row = bd[0] * dim + bd[1]
         base = row * length
-        bc = (b * groups + d // group_size) * length
-        a = A[d]
-        dd = D[d]
-        db = bias[d]
-        # carry = dL/dh_t flowing in from step t + 1 (through exp(delta A)) or from the last state
+        bc = (bd[0] * groups + bd[1] // group_size) * length
+        a = A[bd[1]]
+        dd = D[bd[1]]
+        db = bias[bd[1]]
+        # carry = dL/dh_t arriving from step t + 1 (through exp(dt A)) or from the last state
         carry = vec()
         if has_dlast != 0:
             carry = dlast[row]
         dA_acc = vec()
-        dD_acc = scalar(0.0)
-        dbias_acc = scalar(0.0)
+        dD_acc = zero
+        dbias_acc = zero
         starts = sub_states()
         hs = sub_rows()
         decays = sub_rows()
-        dts = sub_steps()
+        dsps = chunk_steps()
+        for i in range(CHUNK):
+            dsps[i] = one
+        gates = chunk_steps()
+        dgates = chunk_steps()
         nchunks = (length + CHUNK - 1) // CHUNK
         for kr in range(nchunks):
             k = nchunks - 1 - kr
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
+            # pointwise factors of the chunk's steps
+            dts = load_chunk(delta, base, t0, t1, db)
+            if use_softplus != 0:
+                dsps = map_sigmoid(dts)
+                dts = map_softplus(dts)
+            if wp.static(gated):
+                zs = load_chunk(z, base, t0, t1, zero)
+                gates = map_silu(zs)
+                dgates = map_dsilu(zs)
             # pass 1: states at the sub-chunk starts, from the chunk's saved start state
             h = states[row * nchunks + k]
             for s in range(nsub):
                 starts[s] = h
                 if wp.static(nsub > 1):
                     for t in range(t0 + s * sub, wp.min(t0 + s * sub + sub, t1)):
-                        dt = delta[base + t] + db
-                        if use_softplus != 0:
-                            dt = softplus(dt)
+                        dt = dts[t - t0]
                         h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
             for sr in range(nsub):
-                s = nsub - 1 - sr
-                s0 = t0 + s * sub
+                s0 = t0 + (nsub - 1 - sr) * sub
                 s1 = wp.min(s0 + sub, t1)
-                # pass 2: recompute this sub-chunk's states, decays and deltas
-                h = starts[s]
+                # pass 2: recompute this sub-chunk's states and decays
+                h = starts[nsub - 1 - sr]
                 for t in range(s0, s1):
-                    dt = delta[base + t] + db
-                    if use_softplus != 0:
-                        dt = softplus(dt)
+                    dt = dts[t - t0]
                     decay = vexp(dt * a)
                     h = wp.cw_mul(decay, h) + (dt * u[base + t]) * Bt[bc + t]
                     hs[t - s0] = h
                     decays[t - s0] = decay
-                    dts[t - s0] = dt
                 # pass 3: reverse recurrence
                 for tr in range(s0, s1):
                     t = s1 - 1 - (tr - s0)
-                    i = t - s0
-                    h = hs[i]
-                    dt = dts[i]
+                    j = t - t0
+                    h = hs[t - s0]
+                    dt = dts[j]
                     ut = u[base + t]
                     bt = Bt[bc + t]
                     ct = Ct[bc + t]
                     dy = dout[base + t]
-                    if has_z != 0:
-                        zt = z[base + t]
-                        sg = sigmoid(zt)
-                        y = wp.dot(ct, h) + dd * ut
-                        dz[base + t] = dy * y * sg * (scalar(1.0) + zt * (scalar(1.0) - sg))
-                        dy = dy * zt * sg
+                    if wp.static(gated):
+                        dz[base + t] = dy * (wp.dot(ct, h) + dd * ut) * dgates[j]
+                        dy = dy * gates[j]
                     g = carry + dy * ct
                     wp.atomic_add(dCt, bc + t, dy * h)
                     dtu = dt * ut
                     wp.atomic_add(dBt, bc + t, dtu * g)
                     gb = wp.dot(g, bt)
-                    # exp(delta A) * h_{t-1} = h_t - delta u B_t: the decay term without h_{t-1}
+                    # exp(dt A) * h_{t-1} = h_t - dt u B_t: the decay term without h_{t-1}
                     ga = wp.cw_mul(g, h - dtu * bt)
                     dA_acc = dA_acc + dt * ga
-                    ddt = ut * gb + wp.dot(ga, a)
+                    ddx = (ut * gb + wp.dot(ga, a)) * dsps[j]
+                    ddelta[base + t] = ddx
+                    dbias_acc += ddx
                     du[base + t] = dy * dd + dt * gb
                     dD_acc += dy * ut
-                    if use_softplus != 0:
-                        ddt = ddt * sigmoid(delta[base + t] + db)
-                    ddelta[base + t] = ddt
-                    dbias_acc += ddt
-                    carry = wp.cw_mul(decays[i], g)
+                    carry = wp.cw_mul(decays[t - s0], g)
         dA_rows[row] = dA_acc
         dD_rows[row] = dD_acc
         dbias_rows[row] = dbias_acc
@@ -277,19 +330,19 @@ def _flat(t: torch.Tensor) -> Any:
     return warp_runtime.array(t.reshape(-1))
 
 
-def _common(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None,
-            z: torch.Tensor | None, delta_bias: torch.Tensor | None) -> tuple[Any, ...]:
+def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
+            D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
+            delta_softplus: bool) -> tuple[Any, list[int], list[Any]]:
+    """Kernels, size/flag arguments and input arrays shared by the forward and backward launches."""
     batch, dim, length = u.shape
-    groups, n = B.shape[1], A.shape[1]
+    groups = B.shape[1]
     cuda = u.device.type == "cuda"
-    ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda)
+    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None)
     zeros = u.new_zeros(dim)
-    Bt = B.transpose(-1, -2).contiguous()
-    Ct = C.transpose(-1, -2).contiguous()
-    sizes = [batch, dim, length, dim // groups, groups, 0 if cuda else 1]
-    arrays = [_flat(u), None, _rows(A, ks.vec), _rows(Bt, ks.vec), _rows(Ct, ks.vec),
-              _flat(zeros if D is None else D), _flat(u if z is None else z),
-              _flat(zeros if delta_bias is None else delta_bias)]
+    sizes = [batch, dim, length, dim // groups, groups, 0 if cuda else 1, int(delta_softplus)]
+    arrays = [_flat(u), _flat(delta), _rows(A, ks.vec), _rows(B.transpose(-1, -2).contiguous(), ks.vec),
+              _rows(C.transpose(-1, -2).contiguous(), ks.vec), _flat(zeros if D is None else D),
+              _flat(u if z is None else z), _flat(zeros if delta_bias is None else delta_bias)]
     return ks, sizes, arrays
 
 
@@ -301,15 +354,12 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     Inputs as in ``reference`` (contiguous, float32 or float64, B/C 4-D)."""
     batch, dim, length = u.shape
     n = A.shape[1]
-    ks, sizes, arrays = _common(u, A, B, C, D, z, delta_bias)
-    arrays[1] = _flat(delta)
+    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     out = torch.empty_like(u)
     last = u.new_zeros(batch, dim, n)
-    nchunks = -(-length // CHUNK)
-    states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
-    flags = [int(delta_softplus), int(z is not None), int(save_for_backward)]
+    states = u.new_empty(batch, dim, -(-length // CHUNK) if save_for_backward else 0, n)
     _launch(ks.forward, batch * dim, dim // B.shape[1],
-            [*sizes, *flags, *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
+            [*sizes, int(save_for_backward), *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
     return out, last, states if save_for_backward else None
 
 
@@ -324,22 +374,20 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     groups, n = B.shape[1], A.shape[1]
     if saved is None:
         saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True)[2]
-    ks, sizes, arrays = _common(u, A, B, C, D, z, delta_bias)
-    arrays[1] = _flat(delta)
+    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     du = torch.empty_like(u)
     ddelta = torch.empty_like(u)
     dz = torch.empty_like(u) if z is not None else u.new_empty(0)
     dBt = u.new_zeros(batch, groups, length, n)
     dCt = u.new_zeros(batch, groups, length, n)
-    dA_rows = u.new_empty(batch, dim, n)
-    dD_rows = u.new_empty(batch, dim)
-    dbias_rows = u.new_empty(batch, dim)
-    dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
-    flags = [int(delta_softplus), int(z is not None), int(grad_last is not None)]
+    dA_rows = u.new_zeros(batch, dim, n)
+    dD_rows = u.new_zeros(batch, dim)
+    dbias_rows = u.new_zeros(batch, dim)
+    dlast = grad_last if grad_last is not None else u.new_zeros(1, n)
     _launch(ks.backward, batch * dim, dim // groups,
-            [*sizes, *flags, *arrays, _rows(saved, ks.vec), _flat(grad_out.contiguous()), _rows(dlast, ks.vec),
-             _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _rows(dA_rows, ks.vec),
-             _flat(dD_rows), _flat(dbias_rows)], u)
+            [*sizes, int(grad_last is not None), *arrays, _rows(saved, ks.vec), _flat(grad_out.contiguous()),
+             _rows(dlast.contiguous(), ks.vec), _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec),
+             _rows(dCt, ks.vec), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)], u)
     return (du, ddelta, dA_rows.sum(0), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum(0) if D is not None else None, dz if z is not None else None,
             dbias_rows.sum(0) if delta_bias is not None else None)
