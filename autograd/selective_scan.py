@@ -23,8 +23,9 @@ class SelectiveScanFn(torch.autograd.Function):
                 D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
                 delta_softplus: bool, return_last_state: bool, backend: str):
         needs_grad = any(ctx.needs_input_grad[:8])
-        out, last, saved = kernel(_OP, "forward", backend)(u, delta, A, B, C, D, z, delta_bias, delta_softplus,
-                                                           needs_grad)
+        # detach: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
+        plain = [None if t is None else t.detach() for t in (u, delta, A, B, C, D, z, delta_bias)]
+        out, last, saved = kernel(_OP, "forward", backend)(*plain, delta_softplus, needs_grad)
         ctx.delta_softplus, ctx.backend = delta_softplus, backend
         ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, saved)
         ctx.set_materialize_grads(False)
@@ -32,12 +33,12 @@ class SelectiveScanFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor | None, grad_last: torch.Tensor | None = None):
-        u, delta, A, B, C, D, z, delta_bias, saved = ctx.saved_tensors
-        if grad_out is None:
-            grad_out = torch.zeros_like(u)
-        grads = kernel(_OP, "backward", ctx.backend)(
-            grad_out.contiguous(), None if grad_last is None else grad_last.contiguous(), u, delta, A, B, C, D, z,
-            delta_bias, ctx.delta_softplus, saved)
+        u, delta, A, B, C, D, z, delta_bias, saved = (None if t is None else t.detach() for t in ctx.saved_tensors)
+        grad_out = torch.zeros_like(u) if grad_out is None else grad_out.detach().contiguous()
+        if grad_last is not None:
+            grad_last = grad_last.detach().contiguous()
+        grads = kernel(_OP, "backward", ctx.backend)(grad_out, grad_last, u, delta, A, B, C, D, z, delta_bias,
+                                                     ctx.delta_softplus, saved)
         return (*grads, None, None, None)
 
 

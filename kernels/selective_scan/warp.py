@@ -323,7 +323,10 @@ def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.T
 
 def _rows(t: torch.Tensor, vec: Any) -> Any:
     """A contiguous (..., N) tensor as a flat Warp array of N-vectors."""
-    return warp_runtime.array(t.reshape(-1, t.shape[-1]), dtype=vec)
+    flat = t.reshape(-1, t.shape[-1])
+    if flat.stride(-1) != 1:  # torch calls size-1 dims contiguous whatever their stride (N = 1)
+        flat = flat.as_strided(flat.shape, (flat.shape[-1], 1))
+    return warp_runtime.array(flat, dtype=vec)
 
 
 def _flat(t: torch.Tensor) -> Any:

@@ -1,0 +1,250 @@
+"""selective_scan_fn: Warp and Taichi against the reference, gradients, precisions, stability, argument checks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from unilion.autograd.selective_scan import selective_scan_fn
+from unilion.kernels import kernel, use_backend
+
+KERNEL_BACKENDS = ["warp", "taichi"]
+
+
+@dataclass(frozen=True)
+class Case:
+    length: int
+    n: int
+    z: bool = True
+    D: bool = True
+    bias: bool = True
+    softplus: bool = True
+    groups: int = 0          # 0: B/C as (batch, N, L); else (batch, groups, N, L)
+    last: bool = True
+    batch: int = 2
+    dim: int = 8
+
+    def __str__(self) -> str:
+        flags = "".join(f"-{k}" for k in ("z", "D", "bias", "softplus", "last") if getattr(self, k))
+        return f"L{self.length}-N{self.n}-g{self.groups}{flags}-b{self.batch}d{self.dim}"
+
+
+# Every option on and off somewhere, every L and N, L around and beyond the chunk length (64); the long
+# sequences keep batch and dim small.
+CASES = [
+    Case(1, 1, z=False, D=False, bias=False, softplus=False, last=False),
+    Case(1, 16, groups=2),
+    Case(7, 4),
+    Case(7, 16, z=False, bias=False, groups=4, last=False),
+    Case(64, 16, D=False, softplus=False, groups=1),
+    Case(64, 1, z=False, groups=8),
+    Case(130, 16, bias=False, groups=2),
+    Case(130, 4, z=False, D=False, softplus=False),
+    Case(130, 1, last=False, groups=4),
+    Case(2048, 16, batch=1, dim=4),
+    Case(2048, 4, z=False, bias=False, groups=2, batch=1, dim=4, last=False),
+]
+
+
+def make_inputs(case: Case, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
+                seed: int = 0, delta_scale: float = 0.5, delta_shift: float = -1.0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    b, d, length, n = case.batch, case.dim, case.length, case.n
+
+    def rand(*shape: int, scale: float = 1.0, shift: float = 0.0) -> torch.Tensor:
+        return (torch.randn(*shape, generator=g, dtype=torch.float64) * scale + shift).to(device=device, dtype=dtype)
+
+    bc_shape = (b, n, length) if case.groups == 0 else (b, case.groups, n, length)
+    return dict(
+        u=rand(b, d, length),
+        delta=rand(b, d, length, scale=delta_scale, shift=delta_shift if case.softplus else 0.2),
+        A=-(torch.rand(d, n, generator=g, dtype=torch.float64) * 2 + 0.1).to(device=device, dtype=dtype),
+        B=rand(*bc_shape), C=rand(*bc_shape),
+        D=rand(d) if case.D else None,
+        z=rand(b, d, length) if case.z else None,
+        delta_bias=rand(d, scale=0.1) if case.bias else None,
+    )
+
+
+def run(inputs: dict, case: Case, backend: str):
+    return selective_scan_fn(**inputs, delta_softplus=case.softplus, return_last_state=case.last, backend=backend)
+
+
+def rel_err(x: torch.Tensor, ref: torch.Tensor) -> float:
+    """Max error relative to the largest reference magnitude."""
+    scale = ref.abs().max().item()
+    return (x.double() - ref.double()).abs().max().item() / (scale if scale > 0 else 1.0)
+
+
+def outputs_and_grads(inputs: dict, case: Case, backend: str, seed: int = 1):
+    leaves = {k: (v.clone().requires_grad_() if v is not None else None) for k, v in inputs.items()}
+    result = run(leaves, case, backend)
+    out, last = result if case.last else (result, None)
+    g = torch.Generator().manual_seed(seed)
+    loss = (out * torch.randn(out.shape, generator=g, dtype=out.dtype).to(out.device)).sum()
+    if last is not None:
+        loss = loss + (last * torch.randn(last.shape, generator=g, dtype=last.dtype).to(last.device)).sum()
+    loss.backward()
+    grads = {k: v.grad for k, v in leaves.items() if v is not None}
+    return out.detach(), None if last is None else last.detach(), grads
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+@pytest.mark.parametrize("case", CASES, ids=str)
+def test_forward_matches_reference(backend_name, case, device):
+    inputs = make_inputs(case, device=device)
+    ref = run({k: None if v is None else v.cpu() for k, v in inputs.items()}, case, "reference")
+    got = run(inputs, case, backend_name)
+    if case.last:
+        (out, last), (ref_out, ref_last) = got, ref
+        assert last.shape == (case.batch, case.dim, case.n) and last.dtype == torch.float32
+        assert rel_err(last.cpu(), ref_last) < 1e-5
+    else:
+        out, ref_out = got, ref
+    assert isinstance(out, torch.Tensor) and out.shape == (case.batch, case.dim, case.length)
+    assert out.device == inputs["u"].device and out.dtype == torch.float32
+    assert rel_err(out.cpu(), ref_out) < 1e-5
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+@pytest.mark.parametrize("case", [c for c in CASES if c.length > 1 or c.groups], ids=str)
+def test_backward_matches_reference_autograd(backend_name, case, device):
+    inputs = make_inputs(case, device=device)
+    _, _, ref = outputs_and_grads({k: None if v is None else v.cpu() for k, v in inputs.items()}, case, "reference")
+    _, _, got = outputs_and_grads(inputs, case, backend_name)
+    assert got.keys() == ref.keys()
+    for name in ref:
+        assert got[name].shape == ref[name].shape, name
+        assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+def test_backward_float64_matches_reference_across_chunks(backend_name):
+    case = Case(150, 4, groups=2, batch=2, dim=4)
+    inputs = make_inputs(case, dtype=torch.float64, seed=3)
+    _, _, ref = outputs_and_grads(inputs, case, "reference")
+    _, _, got = outputs_and_grads(inputs, case, backend_name)
+    for name in ref:
+        assert got[name].dtype == torch.float64
+        assert rel_err(got[name], ref[name]) < 1e-10, name
+
+
+@pytest.mark.parametrize("case", [Case(5, 2, groups=2, batch=1, dim=2), Case(3, 3, z=False, D=False, bias=False,
+                                                                          softplus=False, batch=2, dim=1)], ids=str)
+def test_gradcheck_float64(backend, case):
+    inputs = make_inputs(case, dtype=torch.float64, seed=5)
+    names = [k for k, v in inputs.items() if v is not None]
+
+    def fn(*tensors):
+        return run(dict(inputs, **dict(zip(names, tensors))), case, backend)
+
+    tensors = tuple(inputs[k].clone().requires_grad_() for k in names)
+    assert torch.autograd.gradcheck(fn, tensors, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_gradcheck_float64_over_a_chunk_boundary():
+    case = Case(70, 2, groups=1, batch=1, dim=2)
+    inputs = make_inputs(case, dtype=torch.float64, seed=6)
+    names = [k for k, v in inputs.items() if v is not None]
+    for name in KERNEL_BACKENDS:
+        def fn(*tensors):
+            return run(dict(inputs, **dict(zip(names, tensors))), case, name)
+
+        tensors = tuple(inputs[k].clone().requires_grad_() for k in names)
+        assert torch.autograd.gradcheck(fn, tensors, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True), name
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_close_to_float32(backend, dtype):
+    case = Case(130, 16, groups=2)
+    inputs = make_inputs(case, dtype=dtype)
+    out, last = run(inputs, case, backend)
+    assert out.dtype == dtype and last.dtype == torch.float32
+    ref_out, ref_last = run({k: None if v is None else v.float() for k, v in inputs.items()}, case, backend)
+    assert rel_err(out.float(), ref_out) < 1e-2
+    assert rel_err(last, ref_last) < 1e-2
+    leaves = {k: (v.clone().requires_grad_() if v is not None else None) for k, v in inputs.items()}
+    run(leaves, case, backend)[0].float().sum().backward()
+    for name, v in leaves.items():
+        if v is not None:
+            assert v.grad.dtype == dtype and torch.isfinite(v.grad.float()).all(), name
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+@pytest.mark.parametrize("softplus", [True, False])
+def test_long_sequence_with_large_delta_stays_finite(backend_name, softplus):
+    case = Case(4096, 16, softplus=softplus, batch=1, dim=4)
+    inputs = make_inputs(case, delta_scale=10.0, delta_shift=30.0)
+    inputs["delta"] = inputs["delta"].abs()
+    out, last, grads = outputs_and_grads(inputs, case, backend_name)
+    assert torch.isfinite(out).all() and torch.isfinite(last).all()
+    for name, g in grads.items():
+        assert torch.isfinite(g).all(), name
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+def test_backward_keeps_only_chunk_states(backend_name):
+    case = Case(300, 4, batch=2, dim=3)
+    x = make_inputs(case)
+    B, C = x["B"].unsqueeze(1), x["C"].unsqueeze(1)
+    out, last, saved = kernel("selective_scan", "forward", backend_name)(
+        x["u"], x["delta"], x["A"], B, C, x["D"], x["z"], x["delta_bias"], True, True)
+    chunks = saved.shape[2]
+    assert saved.shape == (2, 3, chunks, 4) and chunks == math.ceil(300 / 64)
+    _, _, none_saved = kernel("selective_scan", "forward", backend_name)(
+        x["u"], x["delta"], x["A"], B, C, x["D"], x["z"], x["delta_bias"], True, False)
+    assert none_saved is None
+
+
+def test_return_convention_and_backend_context():
+    case = Case(10, 4, last=False)
+    x = make_inputs(case)
+    y = selective_scan_fn(x["u"], x["delta"], x["A"], x["B"], x["C"])
+    assert isinstance(y, torch.Tensor) and y.shape == x["u"].shape
+    y2, last = selective_scan_fn(x["u"], x["delta"], x["A"], x["B"], x["C"], return_last_state=True)
+    torch.testing.assert_close(y, y2)
+    assert last.shape == (2, 8, 4)
+    with use_backend("reference"):
+        ref = selective_scan_fn(x["u"], x["delta"], x["A"], x["B"], x["C"])
+    assert rel_err(y, ref) < 1e-5
+    # the functional form with everything positional, as mamba-ssm callers write it
+    full = selective_scan_fn(x["u"], x["delta"], x["A"], x["B"], x["C"], x["D"], x["z"], x["delta_bias"], True,
+                             False)
+    assert full.shape == x["u"].shape
+
+
+BAD_ARGUMENTS = [
+    ("u", dict(u=torch.zeros(2, 8)), ValueError),
+    ("u", dict(u=torch.zeros(2, 8, 10, dtype=torch.int64)), TypeError),
+    ("u", dict(u=[[0.0]]), TypeError),
+    ("delta", dict(delta=torch.zeros(2, 8, 11)), ValueError),
+    ("delta", dict(delta=torch.zeros(2, 8, 10, dtype=torch.int32)), TypeError),
+    ("A", dict(A=torch.zeros(7, 4)), ValueError),
+    ("A", dict(A=torch.zeros(8, 4, 1)), ValueError),
+    ("A", dict(A=torch.zeros(8, 4, dtype=torch.complex64)), TypeError),
+    ("A", dict(A=torch.zeros(8, 0)), ValueError),
+    ("B", dict(B=torch.zeros(2, 5, 10)), ValueError),
+    ("B", dict(B=torch.zeros(2, 3, 4, 10)), ValueError),       # 3 groups do not divide dim 8
+    ("B", dict(B=torch.zeros(2, 4, 10, 1, 1)), ValueError),
+    ("C", dict(C=torch.zeros(2, 2, 4, 10)), ValueError),       # groups differ from B's
+    ("C", dict(C=torch.zeros(2, 4, 9)), ValueError),
+    ("D", dict(D=torch.zeros(7)), ValueError),
+    ("z", dict(z=torch.zeros(2, 8, 9)), ValueError),
+    ("delta_bias", dict(delta_bias=torch.zeros(8, 1)), ValueError),
+    ("delta_bias", dict(delta_bias=torch.zeros(8, dtype=torch.int64)), TypeError),
+    ("delta_softplus", dict(delta_softplus=1), TypeError),
+    ("return_last_state", dict(return_last_state="yes"), TypeError),
+    ("B", dict(B=torch.zeros(2, 4, 10, device="meta")), ValueError),  # device differs from u's
+    ("backend", dict(backend="cuda-magic"), ValueError),
+]
+
+
+@pytest.mark.parametrize("name,override,error", BAD_ARGUMENTS, ids=[f"{n}-{i}" for i, (n, _, _) in
+                                                                  enumerate(BAD_ARGUMENTS)])
+def test_bad_arguments_raise_naming_the_argument(name, override, error):
+    x = make_inputs(Case(10, 4))
+    with pytest.raises(error, match=name):
+        selective_scan_fn(**dict(x, **override))
