@@ -26,7 +26,9 @@ def check_index(name: str, index: torch.Tensor, length: int, upper: int, device:
         raise ValueError(f"{name}: expected {length} entries, got {index.shape[0]}")
     if index.device != device:
         raise ValueError(f"{name}: expected device {device}, got {index.device}")
-    if length and (int(index.min()) < -1 or int(index.max()) >= upper):
+    if length:
+        low, high = torch.stack(torch.aminmax(index)).tolist()  # one device sync for both bounds
+    if length and (low < -1 or high >= upper):
         raise ValueError(f"{name}: entries must lie in [-1, {upper}) (-1 = none)")
     return index.long().contiguous()
 

@@ -168,8 +168,7 @@ def launch(kernel: Any, dim: int, inputs: list[Any], like: torch.Tensor) -> None
     """Launch on ``like``'s device and current stream (skipped for an empty launch)."""
     if dim == 0:
         return
-    with warp_runtime.on_stream(like) as device:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=device)
+    warp_runtime.launch(kernel, dim, inputs, like)
 
 
 def exclusive_scan(values: torch.Tensor) -> tuple[torch.Tensor, int]:
@@ -179,7 +178,7 @@ def exclusive_scan(values: torch.Tensor) -> tuple[torch.Tensor, int]:
         return out, 0
     with warp_runtime.on_stream(values):
         wp.utils.array_scan(arr(values), arr(out), inclusive=False)
-    return out, int(out[-1]) + int(values[-1])
+    return out, int((out[-1] + values[-1]).item())
 
 
 def arr(tensor: torch.Tensor, dtype: Any = None) -> Any:

@@ -22,9 +22,32 @@ def warp() -> Any:
     return wp
 
 
+@functools.cache
+def _device(torch_device: torch.device) -> Any:
+    return warp().device_from_torch(torch_device)
+
+
 def device_of(tensor: torch.Tensor) -> Any:
     """The Warp device that aliases ``tensor``'s torch device."""
-    return warp().device_from_torch(tensor.device)
+    return _device(tensor.device)
+
+
+_streams: dict[int, Any] = {}
+
+
+def stream_of(tensor: torch.Tensor) -> Any:
+    """Warp's view of PyTorch's current stream on ``tensor``'s CUDA device (None on the CPU).
+
+    Cached per torch stream: building a ``wp.Stream`` per launch costs more than many small kernels.
+    The cached Warp stream holds a reference to its torch stream, so the handle is never reused.
+    """
+    if tensor.device.type != "cuda":
+        return None
+    torch_stream = torch.cuda.current_stream(tensor.device)
+    stream = _streams.get(torch_stream.cuda_stream)
+    if stream is None:
+        stream = _streams[torch_stream.cuda_stream] = warp().stream_from_torch(torch_stream)
+    return stream
 
 
 def array(tensor: torch.Tensor, dtype: Any = None) -> Any:
@@ -32,17 +55,21 @@ def array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return warp().from_torch(tensor, dtype=dtype, requires_grad=False)
 
 
+def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor) -> None:
+    """Launch ``kernel`` on ``like``'s device and, on CUDA, on PyTorch's current stream."""
+    warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream_of(like))
+
+
 @contextlib.contextmanager
 def on_stream(tensor: torch.Tensor) -> Iterator[Any]:
-    """Run Warp work on ``tensor``'s device and, on CUDA, on PyTorch's current stream.
+    """Make PyTorch's current stream Warp's current stream for library calls (sort, scan) inside.
 
-    Yields the Warp device to pass to ``wp.launch``.
-    """
+    Yields the Warp device."""
     wp = warp()
     device = device_of(tensor)
-    if tensor.device.type == "cuda":
-        stream = wp.stream_from_torch(torch.cuda.current_stream(tensor.device))
+    stream = stream_of(tensor)
+    if stream is None:
+        yield device
+    else:
         with wp.ScopedStream(stream, sync_enter=False):
             yield device
-    else:
-        yield device
