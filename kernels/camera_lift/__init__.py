@@ -1,0 +1,1 @@
+"""Camera lift with top-K depth: image features to camera voxels."""
