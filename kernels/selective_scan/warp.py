@@ -303,22 +303,19 @@ def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.T
     On CPU the range is cut into shards of whole ``unit``-channel blocks run concurrently."""
     if count == 0:
         return
+    shards = 1 if like.device.type == "cuda" else min(torch.get_num_threads(), count // unit)
+    if shards <= 1:
+        warp_runtime.launch(kernel, count, [0, *inputs], like)
+        return
     wp = warp_runtime.warp()
-    with warp_runtime.on_stream(like) as device:
-        if like.device.type == "cuda":
-            wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
-            return
-        units = count // unit
-        shards = min(torch.get_num_threads(), units)
-        if shards <= 1:
-            wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
-            return
-        wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
-        bounds = [unit * (units * i // shards) for i in range(shards + 1)]
-        futures = [_cpu_pool().submit(wp.launch, kernel, dim=hi - lo, inputs=[lo, *inputs], device=device)
-                   for lo, hi in zip(bounds[:-1], bounds[1:])]
-        for f in futures:
-            f.result()
+    device = warp_runtime.device_of(like)
+    wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
+    units = count // unit
+    bounds = [unit * (units * i // shards) for i in range(shards + 1)]
+    futures = [_cpu_pool().submit(wp.launch, kernel, dim=hi - lo, inputs=[lo, *inputs], device=device)
+               for lo, hi in zip(bounds[:-1], bounds[1:])]
+    for f in futures:
+        f.result()
 
 
 def _rows(t: torch.Tensor, vec: Any) -> Any:
