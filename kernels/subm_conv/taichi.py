@@ -1,0 +1,140 @@
+"""Taichi submanifold convolution: the neighbour table by sorting and binary search (Taichi has no
+compare-and-swap for a hash table), and the row gathers / scatter-adds of the blocked gather-GEMM-scatter
+on CUDA (GEMMs are torch's).
+
+Neighbour table: the voxel keys are radix-sorted with their positions; one binary search per (voxel, offset)
+for the K // 2 offsets before the centre, each hit also written as the mirror offset's pair (as the Warp
+backend does). On the CPU the row gathers and scatter-adds are torch's (multi-threaded and vectorised:
+several times faster than these kernels measured on 1e5 x 128 rows); on CUDA they are the kernels below
+(float32 / float64 / float16; bfloat16, which Taichi lacks, goes through torch).
+"""
+
+# No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
+import taichi as ti
+import torch
+
+from unilion.kernels import taichi_runtime
+from unilion.kernels.keys import key_bits
+from unilion.kernels.subm_conv import reference
+from unilion.kernels.subm_conv.reference import Int3
+from unilion.kernels.taichi_sort import radix_sort
+
+_TAICHI_ROW_DTYPES = (torch.float16, torch.float32, torch.float64)
+
+
+@ti.kernel
+def _linear_keys(coords: ti.types.ndarray(dtype=ti.i32, ndim=2), keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+                 z_size: ti.i64, y_size: ti.i64, x_size: ti.i64):
+    for i in range(coords.shape[0]):
+        b, z = ti.cast(coords[i, 0], ti.i64), ti.cast(coords[i, 1], ti.i64)
+        y, x = ti.cast(coords[i, 2], ti.i64), ti.cast(coords[i, 3], ti.i64)
+        keys[i] = ((b * z_size + z) * y_size + y) * x_size + x
+
+
+@ti.kernel
+def _count_repeats(sorted_keys: ti.types.ndarray(dtype=ti.i64, ndim=1), repeats: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+    # Keys equal to their predecessor; the atomic only runs for repeats (an error case).
+    for i in range(1, sorted_keys.shape[0]):
+        if sorted_keys[i] == sorted_keys[i - 1]:
+            ti.atomic_add(repeats[0], 1)
+
+
+@ti.kernel
+def _lookup(coords: ti.types.ndarray(dtype=ti.i32, ndim=2), sorted_keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+            order: ti.types.ndarray(dtype=ti.i64, ndim=1), neighbors: ti.types.ndarray(dtype=ti.i32, ndim=2),
+            z_size: ti.i32, y_size: ti.i32, x_size: ti.i32, kz: ti.i32, ky: ti.i32, kx: ti.i32,
+            sz: ti.i32, sy: ti.i32, sx: ti.i32):
+    n = coords.shape[0]
+    num_offsets = neighbors.shape[0]
+    for v, o in ti.ndrange(n, num_offsets // 2):
+        ix = o % kx
+        iy = (o // kx) % ky
+        iz = o // (kx * ky)
+        z = coords[v, 1] + (iz - kz // 2) * sz
+        y = coords[v, 2] + (iy - ky // 2) * sy
+        x = coords[v, 3] + (ix - kx // 2) * sx
+        if 0 <= z < z_size and 0 <= y < y_size and 0 <= x < x_size:
+            key = ((ti.cast(coords[v, 0], ti.i64) * z_size + z) * y_size + y) * x_size + x
+            lo, hi = 0, n
+            while lo < hi:  # first sorted position with a key >= key
+                mid = (lo + hi) // 2
+                if sorted_keys[mid] < key:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            if lo < n:
+                if sorted_keys[lo] == key:
+                    i = ti.cast(order[lo], ti.i32)
+                    neighbors[o, v] = i
+                    neighbors[num_offsets - 1 - o, i] = v
+
+
+@ti.kernel
+def _identity_row(neighbors: ti.types.ndarray(dtype=ti.i32, ndim=2), row: ti.i32):
+    for v in range(neighbors.shape[1]):
+        neighbors[row, v] = v
+
+
+def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3
+              ) -> tuple[torch.Tensor, int]:
+    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords)."""
+    n = coords.shape[0]
+    num_offsets = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    table = torch.full((num_offsets, n), -1, dtype=torch.int32, device=coords.device)
+    if n == 0:
+        return table, 0
+    coords = coords.contiguous()
+    keys = torch.empty(n, dtype=torch.int64, device=coords.device)
+    with taichi_runtime.on_device(coords):
+        _linear_keys(coords, keys, *spatial_shape)
+    max_key = spatial_shape[0] * spatial_shape[1] * spatial_shape[2] * (int(coords[:, 0].max()) + 1) - 1
+    sorted_keys, order = radix_sort(keys, key_bits(max_key))
+    repeats = torch.zeros(1, dtype=torch.int64, device=coords.device)
+    with taichi_runtime.on_device(coords):
+        _count_repeats(sorted_keys, repeats)
+        _identity_row(table, num_offsets // 2)
+        if num_offsets > 1:
+            _lookup(coords, sorted_keys, order, table, *spatial_shape, *kernel_size, *dilation)
+    return table, int(repeats[0])
+
+
+# Rows -------------------------------------------------------------------------------------------------------
+
+
+@ti.kernel
+def _gather_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 out: ti.types.ndarray(ndim=2)):
+    for r, c in ti.ndrange(index.shape[0], src.shape[1]):
+        out[r, c] = src[index[r], c]
+
+
+@ti.kernel
+def _scatter_add_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                      dst: ti.types.ndarray(ndim=2)):
+    # Rows of one call have distinct indices: a plain read-modify-write, no atomics.
+    for r, c in ti.ndrange(index.shape[0], src.shape[1]):
+        d = index[r]
+        dst[d, c] = dst[d, c] + src[r, c]
+
+
+def taichi_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
+    """out[i] = src[index[i]]: src [M, C], index int32 [m], out [m, C] (contiguous)."""
+    if index.shape[0]:
+        with taichi_runtime.on_device(src):
+            _gather_rows(src, index, out)
+
+
+def taichi_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
+    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int32 [m], src [m, C]."""
+    if index.shape[0]:
+        with taichi_runtime.on_device(src):
+            _scatter_add_rows(src, index, dst)
+
+
+def _row_kernels(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd]:
+    if features.device.type == "cuda" and features.dtype in _TAICHI_ROW_DTYPES:
+        return taichi_gather, taichi_scatter_add
+    return reference.torch_gather, reference.torch_scatter_add
+
+
+forward, backward = reference.blocked_functions(_row_kernels)

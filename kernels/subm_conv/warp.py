@@ -1,0 +1,148 @@
+"""Warp submanifold convolution: the neighbour table from a CAS hash set over the voxel keys, and the row
+gathers / scatter-adds of the blocked gather-GEMM-scatter (GEMMs are torch's: MKL or cuBLAS).
+
+Neighbour table: insert every voxel's linear key (``warp_common.hash_insert``), record each slot's voxel,
+then one lookup per (voxel, offset) for the K // 2 offsets before the centre only: a hit of voxel i from
+output n through offset o is also the pair (input n, output i) of the mirror offset K - 1 - o, written
+by the same thread (no two threads write one entry when coords are unique).
+
+On the CPU Warp runs kernels on one thread, unvectorised across rows: there the row gathers and
+scatter-adds are torch's (multi-threaded, about 3-4x faster measured on 1e5 x 128 rows); on CUDA they are
+the Warp kernels below.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from unilion.kernels import warp_common as wc
+from unilion.kernels.hash_unique.warp import table_capacity
+from unilion.kernels.subm_conv import reference
+from unilion.kernels.subm_conv.reference import Int3
+
+wp = wc.wp
+
+@wp.kernel
+def claim_slots(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    owner[slot_of[i]] = i
+
+
+@wp.kernel
+def count_duplicates(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32),
+                     duplicates: wp.array(dtype=wp.int32)):
+    """A voxel whose slot another voxel claimed shares its key (of each group of equal keys, all but one)."""
+    i = wp.tid()
+    if owner[slot_of[i]] != i:
+        wp.atomic_add(duplicates, 0, 1)
+
+
+@wp.kernel
+def lookup_neighbors(coords: wp.array2d(dtype=wp.int32), table: wp.array(dtype=wp.int64),
+                     owner: wp.array(dtype=wp.int32), mask: wp.int64, shape_zyx: wp.vec3i, kernel_zyx: wp.vec3i,
+                     dilation_zyx: wp.vec3i, neighbors: wp.array2d(dtype=wp.int32)):
+    """Thread (n, o), o < K // 2: the voxel at coords[n] + displacement(o), written to [o, n] and mirrored."""
+    n, o = wp.tid()
+    ix = o % kernel_zyx[2]
+    iy = (o / kernel_zyx[2]) % kernel_zyx[1]
+    iz = o / (kernel_zyx[2] * kernel_zyx[1])
+    z = coords[n, 1] + (iz - kernel_zyx[0] / 2) * dilation_zyx[0]
+    y = coords[n, 2] + (iy - kernel_zyx[1] / 2) * dilation_zyx[1]
+    x = coords[n, 3] + (ix - kernel_zyx[2] / 2) * dilation_zyx[2]
+    if z >= 0 and z < shape_zyx[0] and y >= 0 and y < shape_zyx[1] and x >= 0 and x < shape_zyx[2]:
+        key = ((wp.int64(coords[n, 0]) * wp.int64(shape_zyx[0]) + wp.int64(z)) * wp.int64(shape_zyx[1])
+               + wp.int64(y)) * wp.int64(shape_zyx[2]) + wp.int64(x)
+        probe = wc.hash_slot(key, mask)
+        searching = int(1)
+        while searching == 1:
+            found = table[probe]
+            if found == key:
+                i = owner[probe]
+                neighbors[o, n] = i
+                neighbors[neighbors.shape[0] - 1 - o, i] = n
+                searching = 0
+            elif found == wc.EMPTY:
+                searching = 0
+            else:
+                probe = (probe + wp.int64(1)) & mask
+
+
+@wp.kernel
+def identity_row(row: int, neighbors: wp.array2d(dtype=wp.int32)):
+    n = wp.tid()
+    neighbors[row, n] = n
+
+
+def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3
+              ) -> tuple[torch.Tensor, int]:
+    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords)."""
+    n = coords.shape[0]
+    num_offsets = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    device = coords.device
+    table_out = torch.full((num_offsets, n), -1, dtype=torch.int32, device=device)
+    if n == 0:
+        return table_out, 0
+    coords = coords.contiguous()
+    z_size, y_size, x_size = spatial_shape
+    keys = torch.empty(n, dtype=torch.int64, device=device)
+    wc.launch(wc.linear_keys, n, [wc.arr(coords), wp.vec3l(1, 1, 1), wp.vec3l(x_size, y_size, z_size),
+                                  wc.arr(keys)], coords)
+    capacity = table_capacity(n)
+    table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
+    slot_of = torch.empty(n, dtype=torch.int64, device=device)
+    wc.launch(wc.hash_insert, n, [wc.arr(keys), wc.arr(table), capacity - 1, wc.arr(slot_of)], coords)
+    owner = torch.full((capacity,), -1, dtype=torch.int32, device=device)
+    wc.launch(claim_slots, n, [wc.arr(slot_of), wc.arr(owner)], coords)
+    duplicates = torch.zeros(1, dtype=torch.int32, device=device)
+    wc.launch(count_duplicates, n, [wc.arr(slot_of), wc.arr(owner), wc.arr(duplicates)], coords)
+    wc.launch(identity_row, n, [num_offsets // 2, wc.arr(table_out)], coords)
+    if num_offsets > 1:
+        wc.launch(lookup_neighbors, (n, num_offsets // 2),
+                  [wc.arr(coords), wc.arr(table), wc.arr(owner), capacity - 1, wp.vec3i(*spatial_shape),
+                   wp.vec3i(*kernel_size), wp.vec3i(*dilation), wc.arr(table_out)], coords)
+    return table_out, int(duplicates.item())
+
+
+# Rows -------------------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def gather_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int32), lanes: int, out: wp.array2d(dtype=Any)):
+    row, lane = wp.tid()
+    s = index[row]
+    for c in range(lane, out.shape[1], lanes):
+        out[row, c] = src[s, c]
+
+
+@wp.kernel
+def scatter_add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int32), lanes: int,
+                     dst: wp.array2d(dtype=Any)):
+    """dst[index[row]] += src[row], converted to dst's dtype. Rows of one call have distinct indices, so the
+    read-modify-write needs no atomics."""
+    row, lane = wp.tid()
+    d = index[row]
+    for c in range(lane, src.shape[1], lanes):
+        dst[d, c] = dst[d, c] + type(dst[d, c])(src[row, c])
+
+
+def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
+    """out[i] = src[index[i]]: src [M, C], index int32 [m], out [m, C] (contiguous)."""
+    lanes = wc.channel_lanes(src, src.shape[1])
+    wc.launch(gather_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(out)], src)
+
+
+def warp_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
+    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int32 [m], src [m, C]."""
+    lanes = wc.channel_lanes(src, src.shape[1])
+    wc.launch(scatter_add_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(dst)], src)
+
+
+def _row_kernels(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd]:
+    if features.device.type == "cuda":
+        return warp_gather, warp_scatter_add
+    return reference.torch_gather, reference.torch_scatter_add
+
+
+forward, backward = reference.blocked_functions(_row_kernels)

@@ -1,0 +1,337 @@
+import math
+
+import pytest
+import torch
+
+import unilion.autograd.subm_conv as sc
+from unilion.autograd import SparseVoxels
+from unilion.kernels import use_backend
+from unilion.kernels.subm_conv import reference
+from unilion.model.sparse_conv import SpatialFeatureDescriptor, SubMConv3d
+from voxel_cases import random_coords
+
+SHAPE = (7, 9, 11)
+
+
+def make_case(num, batch_size=2, c_in=4, c_out=5, kernel_size=(3, 3, 3), seed=0, dtype=torch.float64,
+              device="cpu", shape=SHAPE):
+    coords = random_coords(num, batch_size, shape, seed, device=device)
+    g = torch.Generator().manual_seed(seed + 1)
+    features = torch.randn(coords.shape[0], c_in, generator=g, dtype=torch.float64)
+    weight = torch.randn(*kernel_size, c_in, c_out, generator=g, dtype=torch.float64) / math.sqrt(c_in * 27)
+    bias = torch.randn(c_out, generator=g, dtype=torch.float64)
+    return coords, features.to(dtype).to(device), weight.to(dtype).to(device), bias.to(dtype).to(device)
+
+
+def dense_conv(features, coords, weight, bias, shape=SHAPE, dilation=(1, 1, 1)):
+    """The oracle: torch conv3d over the densified grid, read at the active sites."""
+    c = coords.long().cpu()
+    batch_size = int(c[:, 0].max()) + 1 if c.shape[0] else 1
+    grid = torch.zeros(batch_size, features.shape[1], *shape, dtype=features.dtype)
+    grid[c[:, 0], :, c[:, 1], c[:, 2], c[:, 3]] = features.cpu()
+    kernel = weight.cpu().permute(4, 3, 0, 1, 2)  # [C_out, C_in, kz, ky, kx]
+    padding = tuple(d * (k // 2) for d, k in zip(dilation, weight.shape[:3]))
+    out = torch.nn.functional.conv3d(grid, kernel, None if bias is None else bias.cpu(), padding=padding,
+                                     dilation=dilation)
+    return out[c[:, 0], :, c[:, 1], c[:, 2], c[:, 3]]
+
+
+def triple(v):
+    return (v,) * 3 if isinstance(v, int) else v
+
+
+def conv(features, coords, weight, bias, backend, dilation=1, shape=SHAPE):
+    kmap = sc.build_kernel_map(coords, shape, tuple(weight.shape[:3]), dilation, backend=backend)
+    return sc.subm_conv3d(features, kmap, weight, bias, backend=backend)
+
+
+# Against the dense oracle and the reference ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kernel_size, dilation", [((3, 3, 3), 1), ((1, 1, 1), 1), ((3, 1, 5), 1), ((3, 3, 3), 2),
+                                                   ((5, 5, 5), (1, 2, 1))])
+def test_reference_matches_dense_conv3d(kernel_size, dilation):
+    coords, x, w, b = make_case(400, kernel_size=kernel_size, seed=3)
+    got = conv(x, coords, w, b, "reference", dilation)
+    want = dense_conv(x, coords, w, b, dilation=triple(dilation))
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel_size, dilation", [((3, 3, 3), 1), ((3, 1, 5), (2, 1, 1))])
+@pytest.mark.parametrize("num", [0, 1, 600])
+def test_backends_match_reference(backend, device, kernel_size, dilation, num):
+    coords, x, w, b = make_case(num, kernel_size=kernel_size, seed=num, dtype=torch.float32, device=device)
+    kmap = sc.build_kernel_map(coords, SHAPE, kernel_size, dilation, backend=backend)
+    want_map = sc.build_kernel_map(coords.cpu(), SHAPE, kernel_size, dilation, backend="reference")
+    for got, want in zip(kmap.rulebook, want_map.rulebook):
+        assert torch.equal(got.cpu(), want) if isinstance(got, torch.Tensor) else got == want
+    grad = torch.randn(x.shape[0], w.shape[-1], device=device)
+    results = []
+    for name, m in ((backend, kmap), ("reference", sc.build_kernel_map(coords, SHAPE, kernel_size, dilation))):
+        xx, ww, bb = (t.clone().requires_grad_() for t in (x, w, b))
+        out = sc.subm_conv3d(xx, m, ww, bb, backend=name)
+        out.backward(grad)
+        results.append([t.detach().cpu() for t in (out, xx.grad, ww.grad, bb.grad)])
+    for got, want in zip(*results):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    if num:
+        torch.testing.assert_close(results[0][0].double(), dense_conv(x.double(), coords, w.double(), b.double(),
+                                                                      dilation=triple(dilation)),
+                                   rtol=1e-5, atol=1e-5)
+
+
+def test_gradcheck_float64(backend):
+    coords, x, w, b = make_case(60, c_in=3, c_out=2, seed=5, shape=(4, 5, 6))
+    kmap = sc.build_kernel_map(coords, (4, 5, 6), backend=backend)
+    inputs = tuple(t.clone().requires_grad_() for t in (x, w, b))
+    assert torch.autograd.gradcheck(lambda f, wt, bs: sc.subm_conv3d(f, kmap, wt, bs, backend=backend), inputs)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_dtypes(backend, device, dtype):
+    coords, x, w, b = make_case(500, c_in=16, c_out=8, seed=7, dtype=dtype, device=device)
+    xx, ww = x.clone().requires_grad_(), w.clone().requires_grad_()
+    out = conv(xx, coords, ww, b, backend)
+    assert out.dtype == dtype
+    out.float().square().sum().backward()
+    assert xx.grad.dtype == dtype and ww.grad.dtype == dtype
+    want = dense_conv(x.double(), coords, w.double(), b.double())
+    torch.testing.assert_close(out.double().cpu(), want, rtol=2e-2, atol=2e-2)
+
+
+def test_blocked_driver_with_small_blocks_and_every_row_kernel():
+    """The CUDA row kernels (Warp, Taichi) run on the CPU too: check them and multi-block offsets."""
+    from unilion.kernels.subm_conv import taichi as taichi_backend
+    from unilion.kernels.subm_conv import warp as warp_backend
+
+    coords, x, w, b = make_case(500, c_in=6, c_out=3, seed=11, dtype=torch.float32)
+    kmap = sc.build_kernel_map(coords, SHAPE)
+    flat = w.reshape(27, 6, 3)
+    want = reference.forward(x, flat, b, kmap.rulebook)
+    g = torch.randn(x.shape[0], 3)
+    want_grads = reference.backward(g, x, flat, kmap.rulebook, True, True)
+    rows = [(reference.torch_gather, reference.torch_scatter_add),
+            (warp_backend.warp_gather, warp_backend.warp_scatter_add),
+            (taichi_backend.taichi_gather, taichi_backend.taichi_scatter_add)]
+    for gather, scatter_add in rows:
+        for block in (7, 1 << 20):
+            got = reference.blocked_forward(x, flat, b, kmap.rulebook, gather, scatter_add, block)
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+            grads = reference.blocked_backward(g, x, flat, kmap.rulebook, True, True, gather, scatter_add, block)
+            for got_grad, want_grad in zip(grads, want_grads):
+                torch.testing.assert_close(got_grad, want_grad, rtol=1e-5, atol=1e-5)
+    half = x.half()
+    got = reference.blocked_forward(half, flat.half(), b.half(), kmap.rulebook, warp_backend.warp_gather,
+                                    warp_backend.warp_scatter_add, 7)
+    torch.testing.assert_close(got.float(), want, rtol=2e-2, atol=2e-2)
+
+
+# spconv (optional, CPU build) ---------------------------------------------------------------------------------
+
+
+def test_matches_spconv_cpu_build():
+    spconv = pytest.importorskip("spconv.pytorch")
+    shape = (16, 40, 40)
+    coords = random_coords(6000, 2, shape, seed=13).contiguous()  # spconv ignores strides: keep it contiguous
+    g = torch.Generator().manual_seed(13)
+    c_in, c_out = 16, 32
+    x = torch.randn(coords.shape[0], c_in, generator=g)
+    layer = spconv.SubMConv3d(c_in, c_out, 3, bias=True, indice_key="subm")
+    ours = SubMConv3d(c_in, c_out, 3, bias=True, indice_key="subm")
+    ours.load_spconv_weights(layer.weight.detach(), layer.bias.detach())
+    voxels = SparseVoxels(x, coords, shape, 2)
+    oracle = dense_conv(x.double(), coords, ours.weight.detach().double(), ours.bias.detach().double(), shape)
+
+    def differing(out):
+        return ((out.double() - oracle).abs().amax(1) > 1e-4).float().mean().item()
+
+    def run_spconv():
+        with torch.no_grad():
+            return layer(spconv.SparseConvTensor(x, coords, list(shape), 2)).features
+
+    threads = torch.get_num_threads()
+    multi = differing(run_spconv())
+    torch.set_num_threads(1)
+    try:
+        single = differing(run_spconv())
+    finally:
+        torch.set_num_threads(threads)
+    print(f"\nspconv CPU SubMConv3d: {multi:.2%} of voxels differ from dense conv3d with {threads} threads, "
+          f"{single:.2%} with 1")
+    assert single == 0.0  # our weight conversion and the oracle agree with spconv where spconv is race-free
+    for backend in ("warp", "taichi", "reference"):
+        with use_backend(backend), torch.no_grad():
+            got = ours(voxels).features
+        assert differing(got) == 0.0, backend
+        torch.testing.assert_close(got.double(), oracle, rtol=1e-5, atol=1e-5)
+
+
+# Edge cases -------------------------------------------------------------------------------------------------
+
+
+def test_single_voxel_and_empty(backend):
+    coords = torch.tensor([[0, 3, 4, 5]], dtype=torch.int32)
+    _, x, w, b = make_case(0, seed=1)
+    x = torch.randn(1, 4, dtype=torch.float64)
+    out = conv(x, coords, w, b, backend)
+    torch.testing.assert_close(out, x @ w[1, 1, 1] + b)
+    empty = torch.zeros(0, 4, dtype=torch.int32)
+    xx = torch.zeros(0, 4, dtype=torch.float64, requires_grad=True)
+    ww = w.clone().requires_grad_()
+    out = conv(xx, empty, ww, b, backend)
+    assert out.shape == (0, 5)
+    out.sum().backward()
+    assert ww.grad.abs().sum() == 0 and xx.grad.shape == (0, 4)
+
+
+def test_voxels_on_every_grid_face(backend):
+    shape = (4, 5, 6)
+    grid = torch.ones(*shape, dtype=torch.bool)
+    grid[1:-1, 1:-1, 1:-1] = False  # the boundary shell: every face, edge and corner
+    zyx = grid.nonzero().int()
+    coords = torch.cat([torch.zeros(zyx.shape[0], 1, dtype=torch.int32), zyx], 1).contiguous()
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(coords.shape[0], 3, generator=g, dtype=torch.float64)
+    w = torch.randn(3, 3, 3, 3, 2, generator=g, dtype=torch.float64)
+    got = conv(x, coords, w, None, backend, shape=shape)
+    torch.testing.assert_close(got, dense_conv(x, coords, w, None, shape), rtol=1e-12, atol=1e-12)
+
+
+def test_samples_with_identical_coords_do_not_mix(backend):
+    one = random_coords(300, 1, SHAPE, seed=4)
+    coords = torch.cat([one, one + torch.tensor([1, 0, 0, 0], dtype=torch.int32),
+                        one + torch.tensor([2, 0, 0, 0], dtype=torch.int32)])
+    _, _, w, b = make_case(0, seed=4)
+    x = torch.randn(coords.shape[0], 4, dtype=torch.float64)
+    got = conv(x, coords, w, b, backend)
+    n = one.shape[0]
+    for s in range(3):
+        alone = conv(x[s * n:(s + 1) * n], one, w, b, "reference")
+        torch.testing.assert_close(got[s * n:(s + 1) * n], alone, rtol=1e-12, atol=1e-12)
+    kmap = sc.build_kernel_map(coords, SHAPE, backend=backend)
+    nb = kmap.rulebook.neighbors.long()
+    valid = nb >= 0
+    sample = coords[:, 0].long()
+    assert torch.equal(sample[nb[valid]], sample.expand_as(nb)[valid])
+
+
+def test_rulebook_order_and_symmetry(backend):
+    coords = random_coords(800, 2, SHAPE, seed=9)
+    kmap = sc.build_kernel_map(coords, SHAPE, backend=backend)
+    rb = kmap.rulebook
+    k = kmap.num_offsets
+    assert rb.starts[k // 2] == rb.starts[k // 2 + 1]  # the centre is implicit
+    assert torch.equal(rb.neighbors[k // 2].long(), torch.arange(coords.shape[0]))
+    for o in range(k):
+        ins, outs = (t[rb.starts[o]:rb.starts[o + 1]].long() for t in (rb.in_index, rb.out_index))
+        assert torch.all(outs[1:] > outs[:-1])  # sorted by output, each output once
+        mirror = k - 1 - o
+        if o != k // 2:
+            assert torch.equal(rb.neighbors[mirror].long()[ins], outs)  # the mirror offset holds the swapped pair
+        delta = coords[ins, 1:] - coords[outs, 1:]
+        assert torch.equal(delta, torch.tensor(reference.kernel_offsets((3, 3, 3), (1, 1, 1))[o]).expand_as(delta))
+
+
+def test_duplicate_coords_raise(backend):
+    coords = torch.tensor([[0, 1, 1, 1], [0, 2, 2, 2], [0, 1, 1, 1]], dtype=torch.int32)
+    with pytest.raises(ValueError, match="coords"):
+        sc.build_kernel_map(coords, SHAPE, backend=backend)
+
+
+@pytest.mark.parametrize("call, error, match", [
+    (lambda c, x, w, m: sc.build_kernel_map(c, SHAPE, 2), ValueError, "kernel_size"),
+    (lambda c, x, w, m: sc.build_kernel_map(c, SHAPE, (3, 4, 3)), ValueError, "kernel_size"),
+    (lambda c, x, w, m: sc.build_kernel_map(c, SHAPE, 3, 0), ValueError, "dilation"),
+    (lambda c, x, w, m: sc.build_kernel_map(c.long(), SHAPE), TypeError, "coords"),
+    (lambda c, x, w, m: sc.build_kernel_map(c[:, :3], SHAPE), ValueError, "coords"),
+    (lambda c, x, w, m: sc.build_kernel_map(c + 20, SHAPE), ValueError, "coords"),
+    (lambda c, x, w, m: sc.build_kernel_map(c, (7, 9)), ValueError, "spatial_shape"),
+    (lambda c, x, w, m: sc.subm_conv3d(x[:-1], m, w), ValueError, "features"),
+    (lambda c, x, w, m: sc.subm_conv3d(x[0], m, w), ValueError, "features"),
+    (lambda c, x, w, m: sc.subm_conv3d(x.long(), m, w), TypeError, "features"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, "map", w), TypeError, "kernel_map"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, m, w.float()), TypeError, "weight"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, m, w[:, :, :, :2]), ValueError, "weight"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, m, w[:2]), ValueError, "weight"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, m, w[0]), ValueError, "weight"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, m, w, torch.zeros(3, dtype=torch.float64)), ValueError, "bias"),
+    (lambda c, x, w, m: sc.subm_conv3d(x, m, w, torch.zeros(5)), TypeError, "bias"),
+    (lambda c, x, w, m: sc.kernel_map(x, 3), TypeError, "voxels"),
+    (lambda c, x, w, m: SubMConv3d(4, 5, 3, stride=2), ValueError, "stride"),
+    (lambda c, x, w, m: SubMConv3d(4, 5, 4), ValueError, "kernel_size"),
+    (lambda c, x, w, m: SubMConv3d(0, 5, 3), ValueError, "in_channels"),
+])
+def test_bad_arguments(call, error, match):
+    coords, x, w, _ = make_case(50, seed=8)
+    kmap = sc.build_kernel_map(coords, SHAPE, backend="reference")
+    with pytest.raises(error, match=match):
+        call(coords, x, w, kmap)
+
+
+# Kernel-map sharing ------------------------------------------------------------------------------------------
+
+
+def test_kernel_map_is_built_once_per_indice_key():
+    coords, x, _, _ = make_case(300, seed=10, dtype=torch.float32)
+    voxels = SparseVoxels(x, coords, SHAPE, 2)
+    layers = [SubMConv3d(4, 4, 3, indice_key="subm1") for _ in range(3)]
+    before = sc.kernel_map_builds()
+    out = voxels
+    for layer in layers:
+        out = layer(out)  # the features change, the coords tensor is the same
+    assert sc.kernel_map_builds() == before + 1
+    SubMConv3d(4, 4, 3, indice_key="subm2")(voxels)
+    SubMConv3d(4, 4, (3, 1, 3), indice_key="subm1")(voxels)
+    assert sc.kernel_map_builds() == before + 3
+    SubMConv3d(4, 4, 3)(voxels)
+    SubMConv3d(4, 4, 3)(voxels)  # no indice_key: no sharing, as spconv
+    assert sc.kernel_map_builds() == before + 5
+    assert sc.kernel_map(voxels, 3, indice_key="subm1") is sc.kernel_map(out, 3, indice_key="subm1")
+    other = SparseVoxels(x, coords.clone(), SHAPE, 2)  # equal values, another tensor: its own map
+    SubMConv3d(4, 4, 3, indice_key="subm1")(other)
+    assert sc.kernel_map_builds() == before + 6
+    coords.add_(0)  # an in-place change invalidates the cached maps
+    SubMConv3d(4, 4, 3, indice_key="subm1")(voxels)
+    assert sc.kernel_map_builds() == before + 7
+
+
+# Modules ------------------------------------------------------------------------------------------------------
+
+
+def test_subm_conv_module_forward_backward(backend):
+    coords, x, _, _ = make_case(400, seed=12, dtype=torch.float32)
+    voxels = SparseVoxels(x.requires_grad_(), coords, SHAPE, 2)
+    layer = SubMConv3d(4, 6, 3, bias=True, indice_key="m")
+    assert layer.weight.shape == (3, 3, 3, 4, 6)
+    bound = 1 / math.sqrt(4 * 27)
+    assert layer.weight.abs().max() <= bound and layer.bias.abs().max() <= bound
+    with use_backend(backend):
+        out = layer(voxels)
+    assert out.coords is voxels.coords and out.features.shape == (x.shape[0], 6)
+    want = dense_conv(x.detach().double(), coords, layer.weight.detach().double(), layer.bias.detach().double())
+    torch.testing.assert_close(out.features.detach().double(), want, rtol=1e-5, atol=1e-5)
+    out.features.square().sum().backward()
+    assert x.grad is not None and layer.weight.grad.abs().sum() > 0 and layer.bias.grad.abs().sum() > 0
+
+
+def test_spatial_feature_descriptor(backend):
+    coords, x, _, _ = make_case(400, seed=14, c_in=8, dtype=torch.float32)
+    voxels = SparseVoxels(x.requires_grad_(), coords, SHAPE, 2)
+    sfd = SpatialFeatureDescriptor(8)
+    assert sfd.conv.bias is None
+    with use_backend(backend):
+        out = sfd(voxels)
+    conv_out = dense_conv(x.detach().double(), coords, sfd.conv.weight.detach().double(), None).float()
+    want = torch.nn.functional.gelu(sfd.norm(conv_out))
+    torch.testing.assert_close(out.features, want, rtol=1e-4, atol=1e-4)
+    out.features.sum().backward()
+    for p in sfd.parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0
+    assert x.grad.abs().sum() > 0
+
+
+def test_weight_conversions_round_trip():
+    w = torch.randn(3, 1, 5, 4, 6)
+    assert torch.equal(sc.weight_from_spconv(sc.weight_to_spconv(w)), w)
+    conv3d = torch.randn(6, 4, 3, 1, 5)
+    assert torch.equal(sc.weight_from_conv3d(conv3d), conv3d.permute(2, 3, 4, 1, 0))
