@@ -1,4 +1,4 @@
-"""Benchmark selective_scan_fn per backend: forward and forward+backward medians after warm-up.
+"""Benchmark selective_scan_fn per backend: forward, forward+backward and backward medians after warm-up.
 
     python bench/bench_selective_scan.py                         # CPU, (8, 256, 512, 16)
     python bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16
@@ -73,7 +73,8 @@ def main() -> None:
     batch, dim, length, n = args.shape
     print(f"selective_scan {args.device} batch={batch} dim={dim} L={length} N={n} {args.dtype} "
           f"(z, D, delta_bias, softplus); torch threads={torch.get_num_threads()}")
-    print(f"{'backend':<10} {'forward ms (median / min)':>26} {'fwd+bwd ms (median / min)':>26}")
+    print(f"{'backend':<10} {'forward ms (median / min)':>26} {'fwd+bwd ms (median / min)':>26} "
+          f"{'backward ms (median / min)':>26}")
     for backend in args.backends:
         repeat = args.reference_repeat if backend == "reference" else args.repeat
         warmup = 1 if backend == "reference" else args.warmup
@@ -90,9 +91,16 @@ def main() -> None:
             out = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
             torch.autograd.grad(out, leaves, grad)
 
+        kept = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
+
+        def bwd() -> None:
+            torch.autograd.grad(kept, leaves, grad, retain_graph=True)
+
         f_med, f_min = median_ms(fwd, repeat, warmup, args.device)
-        b_med, b_min = median_ms(fwd_bwd, repeat, warmup, args.device)
-        print(f"{backend:<10} {f_med:>15.2f} / {f_min:>8.2f} {b_med:>15.2f} / {b_min:>8.2f}", flush=True)
+        fb_med, fb_min = median_ms(fwd_bwd, repeat, warmup, args.device)
+        b_med, b_min = median_ms(bwd, repeat, warmup, args.device)
+        print(f"{backend:<10} {f_med:>15.2f} / {f_min:>8.2f} {fb_med:>15.2f} / {fb_min:>8.2f} "
+              f"{b_med:>15.2f} / {b_min:>8.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -32,14 +32,16 @@ from unilion.kernels import warp_runtime
 CHUNK = 64           # steps between saved states (backward memory: L / CHUNK states per channel)
 SUB_CPU = 64         # steps recomputed into thread-local storage at a time (CPU: one sub-chunk per chunk)
 SUB_CUDA = 16        # smaller on CUDA: thread-local arrays live in (L1-cached) local memory
+BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 
 _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-zeros -ffp-contract=fast"
 
 
 @functools.cache
-def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool) -> types.SimpleNamespace:
+def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> types.SimpleNamespace:
     """Forward and backward kernels for state size ``n``, scalar type ``float32``/``float64``, device kind,
-    and whether the output is gated by silu(z)."""
+    whether the output is gated by silu(z), and whether the backward reduces dB/dC over the channels of a
+    thread block before its atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group))."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -195,7 +197,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool) -> types.SimpleN
                       z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar), states: wp.array(dtype=vec),
                       dout: wp.array(dtype=scalar), dlast: wp.array(dtype=vec),
                       du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
-                      dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dA_rows: wp.array(dtype=vec),
+                      dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dB_flat: wp.array(dtype=scalar),
+                      dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=vec),
                       dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar)):
         bd = channel(wp.tid() + offset, batch, dim, batch_major)
         row = bd[0] * dim + bd[1]
@@ -266,9 +269,14 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool) -> types.SimpleN
                         dz[base + t] = dy * (wp.dot(ct, h) + dd * ut) * dgates[j]
                         dy = dy * gates[j]
                     g = carry + dy * ct
-                    wp.atomic_add(dCt, bc + t, dy * h)
                     dtu = dt * ut
-                    wp.atomic_add(dBt, bc + t, dtu * g)
+                    if wp.static(tiled):
+                        # sum over the block's channels first: one atomic per state per block
+                        wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dy * h), axis=1), offset=(bc + t) * n)
+                        wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g), axis=1), offset=(bc + t) * n)
+                    else:
+                        wp.atomic_add(dCt, bc + t, dy * h)
+                        wp.atomic_add(dBt, bc + t, dtu * g)
                     gb = wp.dot(g, bt)
                     # exp(dt A) * h_{t-1} = h_t - dt u B_t: the decay term without h_{t-1}
                     ga = wp.cw_mul(g, h - dtu * bt)
@@ -283,7 +291,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool) -> types.SimpleN
         dD_rows[row] = dD_acc
         dbias_rows[row] = dbias_acc
 
-    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, vec=vec)
+    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, vec=vec,
+                                 block_dim=BLOCK if tiled else 0)
 
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -297,18 +306,22 @@ def _cpu_pool() -> concurrent.futures.ThreadPoolExecutor:
     return _pool
 
 
-def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.Tensor) -> None:
+def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.Tensor, block_dim: int = 0) -> None:
     """Launch ``kernel`` over channels [0, count); its first input is the channel offset.
 
     On CPU the range is cut into shards of whole ``unit``-channel blocks run concurrently."""
     if count == 0:
         return
-    shards = 1 if like.device.type == "cuda" else min(torch.get_num_threads(), count // unit)
-    if shards <= 1:
-        warp_runtime.launch(kernel, count, [0, *inputs], like)
-        return
     wp = warp_runtime.warp()
     device = warp_runtime.device_of(like)
+    if like.device.type == "cuda":
+        wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device, stream=warp_runtime.stream_of(like),
+                  block_dim=block_dim or None)
+        return
+    shards = min(torch.get_num_threads(), count // unit)
+    if shards <= 1:
+        wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
+        return
     wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
     units = count // unit
     bounds = [unit * (units * i // shards) for i in range(shards + 1)]
@@ -337,9 +350,11 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
-    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None)
+    tiled = cuda and (dim // groups) % BLOCK == 0
+    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled)
     zeros = u.new_zeros(dim)
-    sizes = [batch, dim, length, dim // groups, groups, 0 if cuda else 1, int(delta_softplus)]
+    # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
+    sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
     arrays = [_flat(u), _flat(delta), _rows(A, ks.vec), _rows(B.transpose(-1, -2).contiguous(), ks.vec),
               _rows(C.transpose(-1, -2).contiguous(), ks.vec), _flat(zeros if D is None else D),
               _flat(u if z is None else z), _flat(zeros if delta_bias is None else delta_bias)]
@@ -387,7 +402,8 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     _launch(ks.backward, batch * dim, dim // groups,
             [*sizes, int(grad_last is not None), *arrays, _rows(saved, ks.vec), _flat(grad_out.contiguous()),
              _rows(dlast.contiguous(), ks.vec), _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec),
-             _rows(dCt, ks.vec), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)], u)
+             _rows(dCt, ks.vec), _flat(dBt), _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)],
+            u, ks.block_dim)
     return (du, ddelta, dA_rows.sum(0), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum(0) if D is not None else None, dz if z is not None else None,
             dbias_rows.sum(0) if delta_bias is not None else None)
