@@ -11,6 +11,8 @@ afterwards. On CUDA the scratch rows are per channel and dB/dC accumulate with a
 
 # No ``from __future__ import annotations``: Taichi reads kernel annotations as objects.
 
+from typing import Any
+
 import taichi as ti
 import torch
 
@@ -74,6 +76,11 @@ def _delta(delta: ti.template(), i, bias, use_softplus, dt: ti.template()):
 @ti.func
 def _row(arr: ti.template(), i, n: ti.template()):
     return ti.Vector([arr[i, j] for j in ti.static(range(n))])
+
+
+@ti.func
+def _row_of(arr: ti.template(), w, i, n: ti.template()):
+    return ti.Vector([arr[w, i, j] for j in ti.static(range(n))])
 
 
 @ti.kernel
@@ -197,12 +204,7 @@ def _backward(n: ti.template(), dt: ti.template(), cuda: ti.template(), batch: t
         dbias_rows[row] = dbias_acc
 
 
-@ti.func
-def _row_of(arr: ti.template(), w, i, n: ti.template()):
-    return ti.Vector([arr[w, i, j] for j in ti.static(range(n))])
-
-
-def _dtype(t: torch.Tensor):
+def _dtype(t: torch.Tensor) -> Any:
     return ti.f64 if t.dtype == torch.float64 else ti.f32
 
 
@@ -210,7 +212,10 @@ def _cpu_threads() -> int:
     return max(1, ti.lang.impl.current_cfg().cpu_max_num_threads)
 
 
-def _inputs(u, A, B, C, D, z, delta_bias):
+def _inputs(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None,
+            z: torch.Tensor | None, delta_bias: torch.Tensor | None) -> list[torch.Tensor]:
+    """Kernel inputs: A, B and C transposed to (batch * groups * L, N) rows, zeros for a missing D or
+    delta_bias, u standing in for a missing z (never read)."""
     dim = u.shape[1]
     n = A.shape[1]
     zeros = u.new_zeros(dim)

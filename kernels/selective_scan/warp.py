@@ -10,10 +10,12 @@ pointwise parts (bias + softplus of delta, the silu(z) gate and their derivative
 CPU: Warp runs a launch on one thread, so a launch is split into contiguous shards of channels that run
 concurrently on a small thread pool (a Warp CPU launch releases the GIL). Shards hold whole (batch, group)
 blocks, so the dB/dC rows a shard accumulates into (Warp's CPU atomics are plain adds) are its own.
-float32 CPU kernels vectorise: the N-wide state update (branch-free polynomial exp, compiled with
-reassociation so the C.h reduction vectorises too) and, ``TIME_CPU`` steps at a time, the pointwise
-softplus/sigmoid/silu over time. CUDA: the time block is one step; channels are numbered batch-fastest,
-so the 32 threads of a warp accumulate dB/dC into 32 different batch rows (no same-address atomics).
+float32 CPU kernels vectorise: the N-wide state update (branch-free polynomial exp; compiled with
+reassociation so the C.h reduction vectorises too) and, per chunk, the pointwise softplus/sigmoid/silu,
+computed as loops over the chunk's time steps into thread-local arrays before the sequential recurrence.
+CUDA: the backward sums dB/dC over blocks of ``BLOCK`` channels of one (batch, group) with tile
+reductions before its atomics (when the group size allows; otherwise channels are numbered
+batch-fastest, so a warp's 32 threads add into 32 different batch rows).
 
 Layout handed to the kernels: u, delta, z, out and their gradients flat over (batch, dim, L); A as
 (dim,) N-vectors; B, C transposed to (batch, groups, L) rows of N-vectors; D, delta_bias (dim,).
