@@ -249,3 +249,15 @@ def test_bad_arguments_raise_naming_the_argument(name, override, error):
     x = make_inputs(Case(10, 4))
     with pytest.raises(error, match=name):
         selective_scan_fn(**dict(x, **override))
+
+
+@pytest.mark.parametrize("shape", [(2, 4, 0), (0, 4, 5)])
+def test_empty_sequence_or_batch(backend, shape):
+    b, d, length = shape
+    u = torch.randn(b, d, length, requires_grad=True)
+    y, last = selective_scan_fn(u, torch.randn(b, d, length), -torch.rand(d, 3), torch.randn(b, 3, length),
+                                torch.randn(b, 3, length), torch.ones(d), torch.randn(b, d, length), torch.zeros(d),
+                                True, True, backend=backend)
+    assert y.shape == shape and last.shape == (b, d, 3) and not last.any()
+    y.sum().backward()
+    assert u.grad.shape == shape
