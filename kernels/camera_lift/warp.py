@@ -1,0 +1,254 @@
+"""Warp camera lift and depth projection.
+
+Lift: one fused kernel per (batch, camera, pixel) keeps the K most probable bins (an insertion list in
+registers, one pass over the D bins), unprojects them and writes each candidate's voxel key (-1 outside),
+kept bin and weight; the foundation's unique merges the keys; a row kernel adds weight * feature rows into
+their voxels. Backward: one kernel per pixel gathers its candidates' voxel gradients into the feature row
+and the probability gradients. Rows move as 16-byte vectors (see ``warp_common.row_vectors``).
+
+The geometry kernels are compiled without floating-point contraction (``fuse_fp`` off), so they round
+exactly as the reference does, on CPU and CUDA alike.
+"""
+
+# No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
+import functools
+from typing import Any
+
+import torch
+
+from unilion.kernels import warp_common as wc
+from unilion.kernels.camera_lift.reference import MIN_DEPTH, LiftGrid
+from unilion.kernels.hash_unique.warp import unique_keys
+
+wp = wc.wp
+
+_GEOMETRY_OPTIONS = {"enable_backward": False, "fuse_fp": False}
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def voxel_key(p: wp.vec3d, low: wp.vec3d, size: wp.vec3d, upper: wp.vec3d, shape_xyz: wp.vec3l,
+              b: wp.int64) -> wp.int64:
+    """Key of the voxel holding ``p`` in sample ``b``, or -1 outside the half-open range (as voxelize)."""
+    valid = int(1)
+    cell = wp.vec3l()
+    for axis in range(3):
+        f = wp.floor((p[axis] - low[axis]) / size[axis])
+        if f >= wp.float64(0.0) and f < upper[axis]:  # False for NaN and Inf
+            cell[axis] = wp.int64(f)
+        else:
+            valid = 0
+    key = wp.int64(-1)
+    if valid == 1:
+        key = ((b * shape_xyz[2] + cell[2]) * shape_xyz[1] + cell[1]) * shape_xyz[0] + cell[0]
+    return key
+
+
+@functools.cache
+def _candidates_kernel(k: int, scalar_name: str) -> Any:
+    """Top-k + unprojection + voxel key kernel for probabilities of type ``scalar_name``."""
+    scalar = getattr(wp, scalar_name)
+    values_t = wp.types.vector(length=k, dtype=scalar)
+    bins_t = wp.types.vector(length=k, dtype=wp.int32)
+
+    @wp.kernel(module="unique", module_options={**_GEOMETRY_OPTIONS, "max_unroll": max(16, k)})
+    def lift_candidates(probs: wp.array3d(dtype=scalar), params: wp.array2d(dtype=wp.float64), cams: int,
+                        width: int, pixel_step: wp.vec2d, depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d,
+                        upper: wp.vec3d, shape_xyz: wp.vec3l, weight_by_prob: int,
+                        keys: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32),
+                        weights: wp.array(dtype=scalar)):
+        # probs [B*N, D, H*W]; one thread per (b*N + n, pixel)
+        t = wp.tid()
+        hw = probs.shape[2]
+        bn = t // hw
+        pix = t - bn * hw
+        best = values_t(-scalar(wp.inf))
+        best_bin = bins_t()
+        for j in range(k):
+            best_bin[j] = j  # only -inf / NaN probabilities leave a slot unfilled: keep its bin valid
+        for d in range(probs.shape[1]):
+            p = probs[bn, d, pix]
+            if p > best[k - 1]:  # strict: a later (higher) bin never displaces an equal one
+                carry = p
+                carry_bin = d
+                moving = int(0)
+                for j in range(k):
+                    if moving == 1 or carry > best[j]:
+                        held = best[j]
+                        held_bin = best_bin[j]
+                        best[j] = carry
+                        best_bin[j] = carry_bin
+                        carry = held
+                        carry_bin = held_bin
+                        moving = 1
+
+        row = pix // width
+        u = wp.float64(pix - row * width) * pixel_step[1]
+        v = wp.float64(row) * pixel_step[0]
+        u2 = params[bn, 12] * u + params[bn, 13] * v + params[bn, 14]
+        v2 = params[bn, 15] * u + params[bn, 16] * v + params[bn, 17]
+        ray = wp.vec3d(params[bn, 0] * u2 + params[bn, 1] * v2 + params[bn, 2],
+                       params[bn, 3] * u2 + params[bn, 4] * v2 + params[bn, 5],
+                       params[bn, 6] * u2 + params[bn, 7] * v2 + params[bn, 8])
+        b = wp.int64(bn // cams)
+        for j in range(k):
+            dist = depth[0] + wp.float64(best_bin[j]) * depth[1]
+            point = wp.vec3d(params[bn, 9] + dist * ray[0], params[bn, 10] + dist * ray[1],
+                             params[bn, 11] + dist * ray[2])
+            q = t * k + j
+            keys[q] = voxel_key(point, low, size, upper, shape_xyz, b)
+            bins[q] = best_bin[j]
+            if weight_by_prob == 1:
+                weights[q] = best[j]
+            else:
+                weights[q] = scalar(1.0)
+
+    return lift_candidates
+
+
+@functools.cache
+def _row_kernels(scalar_name: str, width: int) -> Any:
+    """(add, backward) row kernels for rows of ``width``-vectors of ``scalar_name``."""
+    scalar = getattr(wp, scalar_name)
+    row_t = wp.types.vector(length=width, dtype=scalar)
+
+    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    def add_candidates(rows: wp.array2d(dtype=row_t), inverse: wp.array(dtype=wp.int64),
+                       weights: wp.array(dtype=scalar), k: int, lanes: int, out: wp.array2d(dtype=row_t)):
+        q, lane = wp.tid()
+        voxel = inverse[q]
+        if voxel >= wp.int64(0):
+            r = q // k
+            w = weights[q]
+            s = wp.int32(voxel)
+            for c in range(lane, rows.shape[1], lanes):
+                wp.atomic_add(out, s, c, rows[r, c] * w)
+
+    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    def backward(grad_out: wp.array2d(dtype=row_t), rows: wp.array2d(dtype=row_t),
+                 inverse: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32), weights: wp.array(dtype=scalar),
+                 k: int, lanes: int, depth_bins: int, hw: int, need_rows: int, need_probs: int,
+                 grad_rows: wp.array2d(dtype=row_t), grad_probs: wp.array(dtype=scalar)):
+        # one thread per (pixel, lane); the pixel's row of grad_rows is its own, grad_probs takes atomics
+        # only because lanes > 1 on CUDA split each dot product
+        t, lane = wp.tid()
+        bn = t // hw
+        pix = t - bn * hw
+        for j in range(k):
+            q = t * k + j
+            voxel = inverse[q]
+            if voxel >= wp.int64(0):
+                s = wp.int32(voxel)
+                w = weights[q]
+                dot = scalar(0.0)
+                for c in range(lane, rows.shape[1], lanes):
+                    g = grad_out[s, c]
+                    if need_rows == 1:
+                        grad_rows[t, c] = grad_rows[t, c] + g * w
+                    if need_probs == 1:
+                        dot += wp.dot(rows[t, c], g)
+                if need_probs == 1:
+                    wp.atomic_add(grad_probs, (bn * depth_bins + bins[q]) * hw + pix, dot)
+
+    return add_candidates, backward
+
+
+def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
+    """A contiguous [R, C] float tensor as a Warp [R, C / w] array of w-vectors (16 bytes where C allows)."""
+    rows, channels = tensor.shape
+    width = 16 // tensor.element_size()
+    while channels % width:
+        width //= 2
+    vector = wp.types.vector(length=width, dtype=wp.float64 if tensor.dtype == torch.float64 else wp.float32)
+    return wc.arr(tensor.view(rows, channels // width, width), vector), width
+
+
+def _scalar_name(dtype: torch.dtype) -> str:
+    return "float64" if dtype == torch.float64 else "float32"
+
+
+def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Lift and merge; arguments and results as the reference's ``lift_forward``."""
+    batch, cams, depth_bins, height, width = depth_probs.shape
+    pixels, channels = rows.shape
+    device = rows.device
+    q = pixels * grid.k
+    keys = torch.empty(q, dtype=torch.int64, device=device)
+    bins = torch.empty(q, dtype=torch.int32, device=device)
+    weights = torch.empty(q, dtype=rows.dtype, device=device)
+    z_size, y_size, x_size = grid.spatial_shape
+    shape_xyz = wp.vec3l(x_size, y_size, z_size)
+    wc.launch(_candidates_kernel(grid.k, _scalar_name(rows.dtype)), pixels,
+              [wc.arr(depth_probs.view(batch * cams, depth_bins, height * width)), wc.arr(params), cams, width,
+               wp.vec2d(*grid.pixel_step), wp.vec2d(grid.depth_start, grid.depth_step), wp.vec3d(*grid.range_min),
+               wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size), shape_xyz, int(grid.weight_by_prob),
+               wc.arr(keys), wc.arr(bins), wc.arr(weights)], rows)
+
+    unique, inverse, _ = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
+    coords = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=device)
+    wc.launch(wc.decode_keys, unique.shape[0], [wc.arr(unique), shape_xyz, wc.arr(coords)], rows)
+    out = torch.zeros((unique.shape[0], channels), dtype=rows.dtype, device=device)
+    if channels and unique.shape[0]:
+        row_vectors, width_v = _rows(rows)
+        lanes = wc.channel_lanes(rows, channels // width_v)
+        add, _ = _row_kernels(_scalar_name(rows.dtype), width_v)
+        wc.launch(add, (q, lanes), [row_vectors, wc.arr(inverse), wc.arr(weights), grid.k, lanes, _rows(out)[0]],
+                  rows)
+    return coords, out, inverse, bins, weights
+
+
+def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Tensor, bins: torch.Tensor,
+                  weights: torch.Tensor, probs_shape: tuple[int, ...], grid: LiftGrid, need_rows: bool,
+                  need_probs: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Gradients (grad_rows [P, C] or None, grad_probs [B, N, D, H, W] or None); see the reference."""
+    need_probs = need_probs and grid.weight_by_prob
+    pixels, channels = rows.shape
+    grad_rows = torch.zeros_like(rows) if need_rows else None
+    grad_probs = rows.new_zeros(probs_shape) if need_probs else None
+    if pixels and channels and grad_out.shape[0] and (need_rows or need_probs):
+        row_vectors, width_v = _rows(rows)
+        lanes = wc.channel_lanes(rows, channels // width_v)
+        _, backward = _row_kernels(_scalar_name(rows.dtype), width_v)
+        dummy_rows = _rows(rows.new_empty((0, channels)))[0]
+        wc.launch(backward, (pixels, lanes),
+                  [_rows(grad_out)[0], row_vectors, wc.arr(inverse), wc.arr(bins), wc.arr(weights), grid.k, lanes,
+                   probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),
+                   _rows(grad_rows)[0] if need_rows else dummy_rows,
+                   wc.arr(grad_probs.view(-1)) if need_probs else wc.arr(rows.new_empty(0))], rows)
+    return grad_rows, grad_probs
+
+
+@wp.kernel(module="unique", module_options=_GEOMETRY_OPTIONS)
+def project_kernel(points: wp.array2d(dtype=Any), batch_idx: wp.array(dtype=wp.int64),
+                   params: wp.array2d(dtype=wp.float64), batch: int, cams: int, height: int, width: int,
+                   depth: wp.array(dtype=wp.float32)):
+    """One thread per (point, camera): atomic min of the point's depth into its pixel (min is order-free)."""
+    tid = wp.tid()
+    i = tid // cams
+    n = tid - i * cams
+    b = wp.int32(batch_idx[i])
+    if b >= 0 and b < batch:
+        r = b * cams + n
+        x = wp.float64(points[i, 0])
+        y = wp.float64(points[i, 1])
+        z = wp.float64(points[i, 2])
+        d = params[r, 8] * x + params[r, 9] * y + params[r, 10] * z + params[r, 11]
+        if d > wp.float64(MIN_DEPTH):
+            u0 = (params[r, 0] * x + params[r, 1] * y + params[r, 2] * z + params[r, 3]) / d
+            v0 = (params[r, 4] * x + params[r, 5] * y + params[r, 6] * z + params[r, 7]) / d
+            col = wp.floor(params[r, 12] * u0 + params[r, 13] * v0 + params[r, 14])
+            line = wp.floor(params[r, 15] * u0 + params[r, 16] * v0 + params[r, 17])
+            if col >= wp.float64(0.0) and col < wp.float64(width) and line >= wp.float64(0.0) and line < wp.float64(height):
+                wp.atomic_min(depth, (r * height + wp.int32(line)) * width + wp.int32(col), wp.float32(d))
+
+
+def project_depth(points: torch.Tensor, batch_idx: torch.Tensor, params: torch.Tensor, batch: int, cams: int,
+                  image_size: tuple[int, int]) -> torch.Tensor:
+    """Nearest LiDAR return per pixel: depth float32 [B, N, H, W], 0 where none; see the reference."""
+    height, width = image_size
+    depth = torch.full((batch * cams * height * width,), torch.inf, dtype=torch.float32, device=points.device)
+    wc.launch(project_kernel, points.shape[0] * cams,
+              [wc.arr(points), wc.arr(batch_idx), wc.arr(params), batch, cams, height, width, wc.arr(depth)], points)
+    return depth.masked_fill_(depth == torch.inf, 0.0).view(batch, cams, height, width)
+
