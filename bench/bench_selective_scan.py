@@ -37,26 +37,40 @@ def make_inputs(batch: int, dim: int, length: int, n: int, device: str, dtype: t
     return [u, delta, A, B, C, D, z, delta_bias]
 
 
-def median_ms(fn: Callable[[], None], repeat: int, warmup: int, device: str) -> tuple[float, float]:
-    """(median, min) wall time of ``fn`` in ms."""
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-    for _ in range(warmup):
+def time_ms(fn: Callable[[], None], device: str) -> float:
+    """Wall time of one call of ``fn`` in ms (CUDA events on the GPU)."""
+    if device == "cuda":
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
         fn()
-    sync()
-    times = []
-    for _ in range(repeat):
-        if device == "cuda":
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            fn()
-            end.record()
-            end.synchronize()
-            times.append(start.elapsed_time(end))
-        else:
-            t0 = time.perf_counter()
-            fn()
-            times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), min(times)
+        end.record()
+        end.synchronize()
+        return start.elapsed_time(end)
+    t0 = time.perf_counter()
+    fn()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype) -> dict[str, Callable[[], None]]:
+    """The timed calls of one backend: forward (no grad), forward + backward, backward alone."""
+    batch, dim, length, n = shape
+    plain = make_inputs(batch, dim, length, n, device, dtype, False)
+    leaves = make_inputs(batch, dim, length, n, device, dtype, True)
+    grad = torch.randn(batch, dim, length, device=device, dtype=dtype)
+    kept = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
+
+    def fwd() -> None:
+        with torch.no_grad():
+            selective_scan_fn(*plain, delta_softplus=True, backend=backend)
+
+    def fwd_bwd() -> None:
+        out = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
+        torch.autograd.grad(out, leaves, grad)
+
+    def bwd() -> None:
+        torch.autograd.grad(kept, leaves, grad, retain_graph=True)
+
+    return {"forward": fwd, "fwd+bwd": fwd_bwd, "backward": bwd}
 
 
 def main() -> None:
@@ -66,41 +80,31 @@ def main() -> None:
     parser.add_argument("--backends", nargs="+", default=["warp", "taichi", "reference"])
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--reference-repeat", type=int, default=3, help="repeats for the (slow) reference")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16", "float64"])
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape
     print(f"selective_scan {args.device} batch={batch} dim={dim} L={length} N={n} {args.dtype} "
           f"(z, D, delta_bias, softplus); torch threads={torch.get_num_threads()}")
-    print(f"{'backend':<10} {'forward ms (median / min)':>26} {'fwd+bwd ms (median / min)':>26} "
-          f"{'backward ms (median / min)':>26}")
-    for backend in args.backends:
-        repeat = args.reference_repeat if backend == "reference" else args.repeat
-        warmup = 1 if backend == "reference" else args.warmup
-        plain = make_inputs(batch, dim, length, n, args.device, dtype, False)
-        leaves = make_inputs(batch, dim, length, n, args.device, dtype, True)
-
-        def fwd() -> None:
-            with torch.no_grad():
-                selective_scan_fn(*plain, delta_softplus=True, backend=backend)
-
-        grad = torch.randn(batch, dim, length, device=args.device, dtype=dtype)
-
-        def fwd_bwd() -> None:
-            out = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
-            torch.autograd.grad(out, leaves, grad)
-
-        kept = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
-
-        def bwd() -> None:
-            torch.autograd.grad(kept, leaves, grad, retain_graph=True)
-
-        f_med, f_min = median_ms(fwd, repeat, warmup, args.device)
-        fb_med, fb_min = median_ms(fwd_bwd, repeat, warmup, args.device)
-        b_med, b_min = median_ms(bwd, repeat, warmup, args.device)
-        print(f"{backend:<10} {f_med:>15.2f} / {f_min:>8.2f} {fb_med:>15.2f} / {fb_min:>8.2f} "
-              f"{b_med:>15.2f} / {b_min:>8.2f}", flush=True)
+    calls = {backend: cases(backend, args.shape, args.device, dtype) for backend in args.backends}
+    sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
+    for _ in range(args.warmup):
+        for by_phase in calls.values():
+            for fn in by_phase.values():
+                fn()
+    sync()
+    # round-robin over backends and phases, so that all see the same load on a shared machine
+    times: dict[tuple[str, str], list[float]] = {}
+    for _ in range(args.repeat):
+        for backend, by_phase in calls.items():
+            for phase, fn in by_phase.items():
+                times.setdefault((backend, phase), []).append(time_ms(fn, args.device))
+    phases = ["forward", "fwd+bwd", "backward"]
+    print(f"{'backend':<10}" + "".join(f"{p + ' ms (median / min)':>28}" for p in phases))
+    for backend in calls:
+        row = "".join(f"{statistics.median(times[backend, p]):>17.2f} / {min(times[backend, p]):>8.2f}"
+                      for p in phases)
+        print(f"{backend:<10}{row}")
 
 
 if __name__ == "__main__":
