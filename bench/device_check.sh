@@ -1,15 +1,27 @@
 #!/usr/bin/env bash
 # On the GPU machine (see ../shared/device/README.md), after Warp and Taichi are in /tmp/site:
-#   bash bench/device_check.sh [pytest -k expression] [bench ops...]
-# installs unilion into /tmp/proj, runs the CUDA tests, then the GPU benchmarks; logs and JSON go to $OUT.
+#   bash bench/device_check.sh
+# installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
+# STEPS (space-separated: tests ops scan mixer subm lift) picks a subset.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1
 export PYTHONPATH=/tmp/proj:$PYTHONPATH
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-selection=${1:-cuda}
-shift || true
-python3 -m pytest -q -p no:cacheprovider tests -k "$selection" 2>&1 | tee "$OUT/tests.log" | tail -25
-ops=()
-[ "$#" -gt 0 ] && ops=(--ops "$@")
-python3 bench/gpu.py --out "$OUT/bench.json" "${ops[@]}" 2>&1 | tee "$OUT/bench.log" | tail -40
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
+steps=${STEPS:-tests ops scan mixer subm lift}
+has() { [[ " $steps " == *" $1 "* ]]; }
+step() {  # step NAME TIMEOUT_S COMMAND...: run with a time limit, log to $OUT/NAME.log
+  local name=$1 limit=$2
+  shift 2
+  echo "=== $name"
+  timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
+  echo "rc=$?" >> "$OUT/$name.log"
+  tail -n 30 "$OUT/$name.log"
+}
+has tests && step tests 240 python3 -m pytest -q -p no:cacheprovider tests -k cuda
+has ops && step ops 150 python3 bench/gpu.py --out "$OUT/ops.json"
+has scan && step scan 200 bash -c 'for d in float32 bfloat16; do python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype $d --repeat 5 --warmup 1; done'
+has mixer && step mixer 90 python3 bench/bench_mamba_mixer.py --device cuda
+has subm && [ -f bench/bench_subm_conv.py ] && step subm 120 python3 bench/bench_subm_conv.py --device cuda --no-idle-wait
+has lift && [ -f bench/bench_camera_lift.py ] && step lift 90 python3 bench/bench_camera_lift.py --device cuda
+exit 0
