@@ -2,7 +2,8 @@
 
 Conventions (BEVDet / BEVFusion):
 
-- ``cam2ego`` (B, N, 4, 4) maps camera coordinates (x right, y down, z forward) to the ego frame.
+- ``cam2ego`` (B, N, 4, 4) maps camera coordinates (x right, y down, z forward) to the ego frame (an affine
+  pose [R | t]; the last row is taken as (0, 0, 0, 1)).
 - ``intrinsics`` K (B, N, 3, 3): pixel (u, v) of a camera point p is (K p)[:2] / (K p)[2], and its depth
   is d = (K p)[2] (= p.z for the usual K with last row (0, 0, 1)).
 - Image augmentation (resize, crop, flip, rotation) is a 2-D affine map of the image plane given as
@@ -126,6 +127,17 @@ def check_bev_aug(bev_aug: object, batch: int, device: torch.device) -> torch.Te
     return bev_aug.detach().double()
 
 
+def inverse_3x3(m: torch.Tensor) -> torch.Tensor:
+    """Inverse of (..., 3, 3) invertible matrices by cofactors (torch.linalg.inv costs milliseconds on the CPU
+    for a handful of small matrices): the columns of the inverse are cross products of the rows over the
+    determinant."""
+    r0, r1, r2 = m.unbind(-2)
+    cofactors = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)],
+                            dim=-1)
+    det = (r0 * cofactors[..., :, 0]).sum(-1)
+    return cofactors / det[..., None, None]
+
+
 def _image_affine(img_aug_rot: torch.Tensor, img_aug_trans: torch.Tensor) -> torch.Tensor:
     """The image augmentation as one homogeneous 3x3 matrix (translation folded into the last column)."""
     affine = img_aug_rot.clone()
@@ -141,9 +153,9 @@ def lift_params(cam2ego: torch.Tensor, intrinsics: torch.Tensor, img_aug_rot: to
     """
     batch, cams = cam2ego.shape[:2]
     bev_rot = bev_aug[:, None, :3, :3]
-    m = bev_rot @ cam2ego[..., :3, :3] @ torch.linalg.inv(intrinsics)
+    m = bev_rot @ cam2ego[..., :3, :3] @ inverse_3x3(intrinsics)
     o = (bev_rot @ cam2ego[..., :3, 3:]).squeeze(-1) + bev_aug[:, None, :3, 3]
-    inverse_aug = torch.linalg.inv(_image_affine(img_aug_rot, img_aug_trans))[..., :2, :]
+    inverse_aug = inverse_3x3(_image_affine(img_aug_rot, img_aug_trans))[..., :2, :]
     return torch.cat([m.reshape(batch, cams, 9), o, inverse_aug.reshape(batch, cams, 6)], dim=-1).reshape(-1, 18)
 
 
@@ -151,7 +163,8 @@ def projection_params(cam2ego: torch.Tensor, intrinsics: torch.Tensor, img_aug_r
                       img_aug_trans: torch.Tensor) -> torch.Tensor:
     """float64 [B*N, 18] rows (P = K @ ego2cam[:3] (3x4), image affine (2x3)), for checked float64 inputs."""
     batch, cams = cam2ego.shape[:2]
-    ego2cam = torch.linalg.inv(cam2ego)[..., :3, :]
+    rotation_inv = inverse_3x3(cam2ego[..., :3, :3])
+    ego2cam = torch.cat([rotation_inv, -(rotation_inv @ cam2ego[..., :3, 3:])], dim=-1)
     p = intrinsics @ ego2cam
     aug = _image_affine(img_aug_rot, img_aug_trans)[..., :2, :]
     return torch.cat([p.reshape(batch, cams, 12), aug.reshape(batch, cams, 6)], dim=-1).reshape(-1, 18)

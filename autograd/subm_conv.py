@@ -34,7 +34,7 @@ class KernelMap:
     """The rulebook of one coordinate set (see ``unilion.kernels.subm_conv.reference``).
 
     ``rulebook.neighbors`` int32 [K, N] (input row per (offset, output), -1 if absent); ``rulebook.in_index`` /
-    ``out_index`` int32 [P] (the pairs of every offset but the centre, offset-major, sorted by output within
+    ``out_index`` int64 [P] (the pairs of every offset but the centre, offset-major, sorted by output within
     an offset); ``rulebook.starts`` (K + 1 host ints) delimit the offsets.
     """
 
@@ -108,8 +108,9 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     starts = [0]
     for c in counts:
         starts.append(starts[-1] + c)
-    out_index = valid.nonzero()[:, 1].to(torch.int32)  # row-major: offset-major, sorted by output
-    in_index = table[valid]
+    # int64: torch's index_add_ runs ~3x slower with int32 indices on the CPU.
+    out_index = valid.nonzero()[:, 1]  # row-major: offset-major, sorted by output
+    in_index = table[valid].long()
     _stats["builds"] += 1
     return KernelMap(size, dil, shape, Rulebook(table, in_index, out_index, tuple(starts)))
 

@@ -18,10 +18,10 @@ step() {  # step NAME TIMEOUT_S COMMAND...: run with a time limit, log to $OUT/N
   echo "rc=$?" >> "$OUT/$name.log"
   tail -n 30 "$OUT/$name.log"
 }
-has tests && step tests 240 python3 -m pytest -q -p no:cacheprovider tests -k cuda
-has ops && step ops 150 python3 bench/gpu.py --out "$OUT/ops.json"
-has scan && step scan 200 bash -c 'for d in float32 bfloat16; do python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype $d --repeat 5 --warmup 1; done'
-has mixer && step mixer 90 python3 bench/bench_mamba_mixer.py --device cuda
-has subm && [ -f bench/bench_subm_conv.py ] && step subm 120 python3 bench/bench_subm_conv.py --device cuda --no-idle-wait
-has lift && [ -f bench/bench_camera_lift.py ] && step lift 90 python3 bench/bench_camera_lift.py --device cuda
+has tests && step tests 200 python3 -m pytest -q -p no:cacheprovider tests -k cuda
+has scan && step scan 150 bash -c 'for d in float32 bfloat16; do python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype $d --repeat 5 --warmup 1; done'
+has ops && step ops 100 python3 bench/gpu.py --out "$OUT/ops.json"
+has mixer && step mixer 60 python3 bench/bench_mamba_mixer.py --device cuda
+has subm && [ -f bench/bench_subm_conv.py ] && step subm 90 python3 bench/bench_subm_conv.py --device cuda --no-idle-wait
+has lift && [ -f bench/bench_camera_lift.py ] && step lift 60 python3 bench/bench_camera_lift.py --device cuda
 exit 0

@@ -43,9 +43,17 @@ class LiftGrid(NamedTuple):
 
 
 def top_k_bins(depth_probs: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """depth_probs [B, N, D, H, W] -> (bins int64 [Q], probabilities [Q]) of the kept candidates."""
-    probs, bins = torch.sort(depth_probs, dim=2, descending=True, stable=True)  # stable: ties -> lower bin
-    return bins[:, :, :k].movedim(2, -1).reshape(-1), probs[:, :, :k].movedim(2, -1).reshape(-1)
+    """depth_probs [B, N, D, H, W] (finite) -> (bins int64 [Q], probabilities [Q]) of the kept candidates."""
+    probs = depth_probs.movedim(2, -1).reshape(-1, depth_probs.shape[2])  # [P, D]
+    kth = torch.topk(probs, k, dim=1).values[:, -1:]
+    above = probs > kth
+    tied = probs == kth
+    # torch.topk's choice among equal values is unspecified: keep every bin above the k-th largest value,
+    # then the lowest tied bins up to k
+    keep = above | (tied & (tied.cumsum(1) <= k - above.sum(1, keepdim=True)))
+    bins = keep.nonzero()[:, 1].view(-1, k)  # ascending per pixel, so the stable sort puts ties lower-bin first
+    kept, order = torch.sort(probs.gather(1, bins), dim=1, descending=True, stable=True)
+    return bins.gather(1, order).reshape(-1), kept.reshape(-1)
 
 
 def candidate_keys(bins: torch.Tensor, params: torch.Tensor, shape: tuple[int, ...], grid: LiftGrid) -> torch.Tensor:

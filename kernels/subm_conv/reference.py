@@ -10,7 +10,7 @@ K // 2 is the centre (the identity). Neighbours outside the grid are absent; sam
 The rulebook of one coordinate set:
 
 - ``neighbors`` int32 [K, N]: the input row that output n reads through offset o, -1 if absent;
-- ``in_index`` / ``out_index`` int32 [P]: the (input, output) pairs of every offset but the centre,
+- ``in_index`` / ``out_index`` int64 [P]: the (input, output) pairs of every offset but the centre,
   offset-major, each offset's pairs sorted by output; ``starts`` [K + 1] (host ints): offset o's pairs are
   ``[starts[o], starts[o + 1])`` (the centre's range is empty: it is the identity, done as one GEMM).
 
@@ -30,9 +30,9 @@ import torch
 from unilion.kernels.keys import linear_keys
 
 Int3 = tuple[int, int, int]
-# gather(src [M, C], index int32 [m], out [m, C]): out[i] = src[index[i]]
+# gather(src [M, C], index int64 [m], out [m, C]): out[i] = src[index[i]]
 RowGather = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
-# scatter_add(dst [M, C], index int32 [m], src [m, C]): dst[index[i]] += src[i] (index entries distinct)
+# scatter_add(dst [M, C], index int64 [m], src [m, C]): dst[index[i]] += src[i] (index entries distinct)
 RowScatterAdd = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
 RowKernels = Callable[[torch.Tensor], tuple[RowGather, RowScatterAdd]]
 _HALF = (torch.float16, torch.bfloat16)

@@ -102,14 +102,14 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
 
 
 @ti.kernel
-def _gather_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i32, ndim=1),
+def _gather_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i64, ndim=1),
                  out: ti.types.ndarray(ndim=2)):
     for r, c in ti.ndrange(index.shape[0], src.shape[1]):
         out[r, c] = src[index[r], c]
 
 
 @ti.kernel
-def _scatter_add_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i32, ndim=1),
+def _scatter_add_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i64, ndim=1),
                       dst: ti.types.ndarray(ndim=2)):
     # Rows of one call have distinct indices: a plain read-modify-write, no atomics.
     for r, c in ti.ndrange(index.shape[0], src.shape[1]):
@@ -118,14 +118,14 @@ def _scatter_add_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dty
 
 
 def taichi_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
-    """out[i] = src[index[i]]: src [M, C], index int32 [m], out [m, C] (contiguous)."""
+    """out[i] = src[index[i]]: src [M, C], index int64 [m], out [m, C] (contiguous)."""
     if index.shape[0]:
         with taichi_runtime.on_device(src):
             _gather_rows(src, index, out)
 
 
 def taichi_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
-    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int32 [m], src [m, C]."""
+    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int64 [m], src [m, C]."""
     if index.shape[0]:
         with taichi_runtime.on_device(src):
             _scatter_add_rows(src, index, dst)

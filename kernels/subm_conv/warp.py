@@ -109,32 +109,32 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
 
 
 @wp.kernel
-def gather_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int32), lanes: int, out: wp.array2d(dtype=Any)):
+def gather_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int, out: wp.array2d(dtype=Any)):
     row, lane = wp.tid()
-    s = index[row]
+    s = wp.int32(index[row])
     for c in range(lane, out.shape[1], lanes):
         out[row, c] = src[s, c]
 
 
 @wp.kernel
-def scatter_add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int32), lanes: int,
+def scatter_add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
                      dst: wp.array2d(dtype=Any)):
     """dst[index[row]] += src[row], converted to dst's dtype. Rows of one call have distinct indices, so the
     read-modify-write needs no atomics."""
     row, lane = wp.tid()
-    d = index[row]
+    d = wp.int32(index[row])
     for c in range(lane, src.shape[1], lanes):
         dst[d, c] = dst[d, c] + type(dst[d, c])(src[row, c])
 
 
 def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
-    """out[i] = src[index[i]]: src [M, C], index int32 [m], out [m, C] (contiguous)."""
+    """out[i] = src[index[i]]: src [M, C], index int64 [m], out [m, C] (contiguous)."""
     lanes = wc.channel_lanes(src, src.shape[1])
     wc.launch(gather_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(out)], src)
 
 
 def warp_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
-    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int32 [m], src [m, C]."""
+    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int64 [m], src [m, C]."""
     lanes = wc.channel_lanes(src, src.shape[1])
     wc.launch(scatter_add_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(dst)], src)
 
