@@ -11,12 +11,14 @@ exactly as the reference does, on CPU and CUDA alike.
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
+import concurrent.futures
 import functools
 from typing import Any
 
 import torch
 
 from unilion.kernels import warp_common as wc
+from unilion.kernels import warp_runtime
 from unilion.kernels.camera_lift.reference import MIN_DEPTH, LiftGrid
 from unilion.kernels.hash_unique.warp import unique_keys
 
@@ -52,13 +54,14 @@ def _candidates_kernel(k: int, scalar_name: str) -> Any:
     bins_t = wp.types.vector(length=k, dtype=wp.int32)
 
     @wp.kernel(module="unique", module_options={**_GEOMETRY_OPTIONS, "max_unroll": max(16, k)})
-    def lift_candidates(probs: wp.array3d(dtype=scalar), params: wp.array2d(dtype=wp.float64), cams: int,
+    def lift_candidates(offset: int, probs: wp.array3d(dtype=scalar), params: wp.array2d(dtype=wp.float64), cams: int,
                         width: int, pixel_step: wp.vec2d, depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d,
                         upper: wp.vec3d, shape_xyz: wp.vec3l, weight_by_prob: int,
                         keys: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32),
                         weights: wp.array(dtype=scalar)):
         # probs [B*N, D, H*W]; one thread per (b*N + n, pixel)
-        t = wp.tid()
+        t, _ = wp.tid()
+        t += offset
         hw = probs.shape[2]
         bn = t // hw
         pix = t - bn * hw
@@ -107,14 +110,18 @@ def _candidates_kernel(k: int, scalar_name: str) -> Any:
 
 
 @functools.cache
-def _row_kernels(scalar_name: str, width: int) -> Any:
-    """(add, backward) row kernels for rows of ``width``-vectors of ``scalar_name``."""
+def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
+    """(add, backward) row kernels for rows of ``width``-vectors of ``scalar_name`` and k candidates a pixel."""
     scalar = getattr(wp, scalar_name)
     row_t = wp.types.vector(length=width, dtype=scalar)
+    voxels_t = wp.types.vector(length=k, dtype=wp.int32)
+    weights_t = wp.types.vector(length=k, dtype=scalar)
+    options = {"enable_backward": False, "max_unroll": max(16, k)}
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    @wp.kernel(module="unique", module_options=options)
     def add_candidates(rows: wp.array2d(dtype=row_t), inverse: wp.array(dtype=wp.int64),
-                       weights: wp.array(dtype=scalar), k: int, lanes: int, out: wp.array2d(dtype=row_t)):
+                       weights: wp.array(dtype=scalar), lanes: int, out: wp.array2d(dtype=row_t)):
+        # one thread per (candidate, lane); lanes > 1 (CUDA) add disjoint channels of the same row
         q, lane = wp.tid()
         voxel = inverse[q]
         if voxel >= wp.int64(0):
@@ -124,33 +131,66 @@ def _row_kernels(scalar_name: str, width: int) -> Any:
             for c in range(lane, rows.shape[1], lanes):
                 wp.atomic_add(out, s, c, rows[r, c] * w)
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False})
-    def backward(grad_out: wp.array2d(dtype=row_t), rows: wp.array2d(dtype=row_t),
+    @wp.kernel(module="unique", module_options=options)
+    def backward(offset: int, grad_out: wp.array2d(dtype=row_t), rows: wp.array2d(dtype=row_t),
                  inverse: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32), weights: wp.array(dtype=scalar),
-                 k: int, lanes: int, depth_bins: int, hw: int, need_rows: int, need_probs: int,
+                 lanes: int, depth_bins: int, hw: int, need_rows: int, need_probs: int,
                  grad_rows: wp.array2d(dtype=row_t), grad_probs: wp.array(dtype=scalar)):
-        # one thread per (pixel, lane); the pixel's row of grad_rows is its own, grad_probs takes atomics
-        # only because lanes > 1 on CUDA split each dot product
+        # one thread per (pixel, lane): the pixel's grad_rows row is written once, by its own lanes; grad_probs
+        # takes atomics only because lanes > 1 (CUDA) split each dot product
         t, lane = wp.tid()
-        bn = t // hw
-        pix = t - bn * hw
+        t += offset
+        voxel = voxels_t()
+        w = weights_t()
         for j in range(k):
-            q = t * k + j
-            voxel = inverse[q]
-            if voxel >= wp.int64(0):
-                s = wp.int32(voxel)
-                w = weights[q]
-                dot = scalar(0.0)
-                for c in range(lane, rows.shape[1], lanes):
-                    g = grad_out[s, c]
-                    if need_rows == 1:
-                        grad_rows[t, c] = grad_rows[t, c] + g * w
-                    if need_probs == 1:
-                        dot += wp.dot(rows[t, c], g)
-                if need_probs == 1:
-                    wp.atomic_add(grad_probs, (bn * depth_bins + bins[q]) * hw + pix, dot)
+            v = inverse[t * k + j]
+            voxel[j] = wp.where(v >= wp.int64(0), wp.int32(v), -1)
+            w[j] = weights[t * k + j]
+        dots = weights_t()
+        for c in range(lane, rows.shape[1], lanes):
+            acc = row_t()
+            feature = rows[t, c]
+            for j in range(k):
+                if voxel[j] >= 0:
+                    g = grad_out[voxel[j], c]
+                    acc += g * w[j]
+                    dots[j] = dots[j] + wp.dot(feature, g)
+            if need_rows == 1:
+                grad_rows[t, c] = acc
+        if need_probs == 1:
+            bn = t // hw
+            pix = t - bn * hw
+            for j in range(k):
+                if voxel[j] >= 0:
+                    wp.atomic_add(grad_probs, (bn * depth_bins + bins[t * k + j]) * hw + pix, dots[j])
 
     return add_candidates, backward
+
+
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like: torch.Tensor) -> None:
+    """Launch ``kernel`` over (pixels, lanes); its first input is the pixel offset.
+
+    Warp runs a CPU launch on one thread (and releases the GIL), so on the CPU the pixels are cut into
+    contiguous shards that run concurrently on a small pool; the kernels write only their pixels' outputs.
+    """
+    global _pool
+    shards = 1 if like.device.type == "cuda" else min(torch.get_num_threads(), pixels // 1024)
+    if shards <= 1:
+        wc.launch(kernel, (pixels, lanes), [0, *inputs], like)
+        return
+    device = warp_runtime.device_of(like)
+    wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
+                                                      thread_name_prefix="unilion-camera-lift")
+    bounds = [pixels * i // shards for i in range(shards + 1)]
+    futures = [_pool.submit(wp.launch, kernel, dim=(hi - lo, lanes), inputs=[lo, *inputs], device=device)
+               for lo, hi in zip(bounds[:-1], bounds[1:])]
+    for future in futures:
+        future.result()
 
 
 def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
@@ -179,11 +219,11 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     weights = torch.empty(q, dtype=rows.dtype, device=device)
     z_size, y_size, x_size = grid.spatial_shape
     shape_xyz = wp.vec3l(x_size, y_size, z_size)
-    wc.launch(_candidates_kernel(grid.k, _scalar_name(rows.dtype)), pixels,
-              [wc.arr(depth_probs.view(batch * cams, depth_bins, height * width)), wc.arr(params), cams, width,
-               wp.vec2d(*grid.pixel_step), wp.vec2d(grid.depth_start, grid.depth_step), wp.vec3d(*grid.range_min),
-               wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size), shape_xyz, int(grid.weight_by_prob),
-               wc.arr(keys), wc.arr(bins), wc.arr(weights)], rows)
+    _launch_pixels(_candidates_kernel(grid.k, _scalar_name(rows.dtype)), pixels, 1,
+                   [wc.arr(depth_probs.view(batch * cams, depth_bins, height * width)), wc.arr(params), cams, width,
+                    wp.vec2d(*grid.pixel_step), wp.vec2d(grid.depth_start, grid.depth_step),
+                    wp.vec3d(*grid.range_min), wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size),
+                    shape_xyz, int(grid.weight_by_prob), wc.arr(keys), wc.arr(bins), wc.arr(weights)], rows)
 
     unique, inverse, _ = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
     coords = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=device)
@@ -192,9 +232,8 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     if channels and unique.shape[0]:
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
-        add, _ = _row_kernels(_scalar_name(rows.dtype), width_v)
-        wc.launch(add, (q, lanes), [row_vectors, wc.arr(inverse), wc.arr(weights), grid.k, lanes, _rows(out)[0]],
-                  rows)
+        add, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+        wc.launch(add, (q, lanes), [row_vectors, wc.arr(inverse), wc.arr(weights), lanes, _rows(out)[0]], rows)
     return coords, out, inverse, bins, weights
 
 
@@ -204,18 +243,18 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
     """Gradients (grad_rows [P, C] or None, grad_probs [B, N, D, H, W] or None); see the reference."""
     need_probs = need_probs and grid.weight_by_prob
     pixels, channels = rows.shape
-    grad_rows = torch.zeros_like(rows) if need_rows else None
+    grad_rows = torch.empty_like(rows) if need_rows else None  # every row is written
     grad_probs = rows.new_zeros(probs_shape) if need_probs else None
-    if pixels and channels and grad_out.shape[0] and (need_rows or need_probs):
-        row_vectors, width_v = _rows(rows)
-        lanes = wc.channel_lanes(rows, channels // width_v)
-        _, backward = _row_kernels(_scalar_name(rows.dtype), width_v)
-        dummy_rows = _rows(rows.new_empty((0, channels)))[0]
-        wc.launch(backward, (pixels, lanes),
-                  [_rows(grad_out)[0], row_vectors, wc.arr(inverse), wc.arr(bins), wc.arr(weights), grid.k, lanes,
-                   probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),
-                   _rows(grad_rows)[0] if need_rows else dummy_rows,
-                   wc.arr(grad_probs.view(-1)) if need_probs else wc.arr(rows.new_empty(0))], rows)
+    if not (pixels and channels and (need_rows or need_probs)):
+        return grad_rows, grad_probs
+    row_vectors, width_v = _rows(rows)
+    lanes = wc.channel_lanes(rows, channels // width_v)
+    _, backward = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+    _launch_pixels(backward, pixels, lanes,
+                   [_rows(grad_out)[0], row_vectors, wc.arr(inverse), wc.arr(bins), wc.arr(weights), lanes,
+                    probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),
+                    _rows(grad_rows if need_rows else rows[:0])[0],
+                    wc.arr(grad_probs.view(-1) if need_probs else rows.new_empty(0))], rows)
     return grad_rows, grad_probs
 
 
