@@ -24,6 +24,7 @@ import torch
 
 from unilion.kernels.hash_unique.reference import unique_keys
 from unilion.kernels.keys import decode_keys
+from unilion.kernels.scatter_reduce.reference import gather_rows
 
 PARAMS = 18  # float64 numbers per camera row, lift and projection alike
 MIN_DEPTH = 1e-3  # metres: projected points at or below this depth (behind the camera) are dropped
@@ -117,9 +118,7 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
     grad_probs = rows.new_zeros(probs_shape) if need_probs else None
     pixel = torch.arange(pixels, device=rows.device)
     for rank in range(grid.k):
-        index = inverse[rank::grid.k]
-        valid = index >= 0
-        g = grad_out[index.clamp(min=0)] * valid[:, None]
+        g = gather_rows(grad_out, inverse[rank::grid.k])  # zero rows for candidates outside the range
         if grad_rows is not None:
             grad_rows += g * weights[rank::grid.k, None]
         if grad_probs is not None:

@@ -119,12 +119,15 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
     options = {"enable_backward": False, "max_unroll": max(16, k)}
 
     @wp.kernel(module="unique", module_options=options)
-    def add_candidates(rows: wp.array2d(dtype=row_t), inverse: wp.array(dtype=wp.int64),
-                       weights: wp.array(dtype=scalar), lanes: int, out: wp.array2d(dtype=row_t)):
-        # one thread per (candidate, lane); lanes > 1 (CUDA) add disjoint channels of the same row
+    def add_candidates(first: wp.int64, end: wp.int64, rows: wp.array2d(dtype=row_t),
+                       inverse: wp.array(dtype=wp.int64), weights: wp.array(dtype=scalar), lanes: int,
+                       out: wp.array2d(dtype=row_t)):
+        # one thread per (candidate, lane), adding only into voxels [first, end): concurrent CPU shards own
+        # disjoint voxel ranges (Warp's CPU atomics are plain adds), and each shard adds in candidate order,
+        # so the sums are the same however many shards run. lanes > 1 (CUDA) add disjoint channels.
         q, lane = wp.tid()
         voxel = inverse[q]
-        if voxel >= wp.int64(0):
+        if voxel >= first and voxel < end:
             r = q // k
             w = weights[q]
             s = wp.int32(voxel)
@@ -170,27 +173,34 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 
 
-def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like: torch.Tensor) -> None:
-    """Launch ``kernel`` over (pixels, lanes); its first input is the pixel offset.
+def _shards(like: torch.Tensor, work: int) -> int:
+    """Concurrent launches for ``work`` items: Warp runs a CPU launch on one thread (releasing the GIL), so
+    on the CPU a launch is cut into one shard per torch thread; CUDA takes one launch."""
+    return 1 if like.device.type == "cuda" else max(1, min(torch.get_num_threads(), work // 1024))
 
-    Warp runs a CPU launch on one thread (and releases the GIL), so on the CPU the pixels are cut into
-    contiguous shards that run concurrently on a small pool; the kernels write only their pixels' outputs.
-    """
+
+def _run(kernel: Any, launches: list[tuple[tuple[int, int], list[Any]]], like: torch.Tensor) -> None:
+    """Launch ``kernel`` once per (dim, inputs), concurrently on a small thread pool when there are several."""
     global _pool
-    shards = 1 if like.device.type == "cuda" else min(torch.get_num_threads(), pixels // 1024)
-    if shards <= 1:
-        wc.launch(kernel, (pixels, lanes), [0, *inputs], like)
+    if len(launches) == 1:
+        wc.launch(kernel, *launches[0], like)
         return
     device = warp_runtime.device_of(like)
     wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
     if _pool is None:
         _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
                                                       thread_name_prefix="unilion-camera-lift")
-    bounds = [pixels * i // shards for i in range(shards + 1)]
-    futures = [_pool.submit(wp.launch, kernel, dim=(hi - lo, lanes), inputs=[lo, *inputs], device=device)
-               for lo, hi in zip(bounds[:-1], bounds[1:])]
+    futures = [_pool.submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
     for future in futures:
         future.result()
+
+
+def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like: torch.Tensor) -> None:
+    """Launch a per-pixel kernel (first input: the pixel offset) over (pixels, lanes), in contiguous shards of
+    pixels on the CPU; such kernels write only their own pixels' outputs."""
+    shards = _shards(like, pixels)
+    bounds = [pixels * i // shards for i in range(shards + 1)]
+    _run(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:])], like)
 
 
 def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
@@ -233,7 +243,10 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
         add, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
-        wc.launch(add, (q, lanes), [row_vectors, wc.arr(inverse), wc.arr(weights), lanes, _rows(out)[0]], rows)
+        m = unique.shape[0]
+        shards = _shards(rows, m)
+        inputs = [row_vectors, wc.arr(inverse), wc.arr(weights), lanes, _rows(out)[0]]
+        _run(add, [((q, lanes), [m * i // shards, m * (i + 1) // shards, *inputs]) for i in range(shards)], rows)
     return coords, out, inverse, bins, weights
 
 
