@@ -1,8 +1,8 @@
 """Taichi camera lift and depth projection.
 
 The same plan as the Warp backend: one kernel per (batch, camera, pixel) for top-K selection (an unrolled
-insertion list), unprojection and the voxel key; the sort-based Taichi unique; an atomic row scatter; a
-per-pixel backward. Geometry is float64 in the reference's operation order (Taichi runs with fast_math off,
+insertion list), unprojection and the voxel key; the sort-based Taichi unique; a row scatter (atomic on
+CUDA, voxel-range owned shards with plain adds on the CPU); a per-pixel backward. Geometry is float64 in the reference's operation order (Taichi runs with fast_math off,
 so nothing is contracted into fused multiply-adds). Probabilities are compared in float64 (exact for
 float32 inputs, so the order is the same).
 """
@@ -87,6 +87,7 @@ def _lift_candidates(probs: ti.types.ndarray(ndim=3), params: ti.types.ndarray(d
 @ti.kernel
 def _add_candidates(rows: ti.types.ndarray(ndim=2), inverse: ti.types.ndarray(dtype=ti.i64, ndim=1),
                     weights: ti.types.ndarray(ndim=1), k: ti.i32, out: ti.types.ndarray(ndim=2)):
+    # CUDA: one thread per (candidate, channel), atomic adds
     for q, c in ti.ndrange(inverse.shape[0], rows.shape[1]):
         voxel = inverse[q]
         if 0 <= voxel < out.shape[0]:
@@ -94,29 +95,51 @@ def _add_candidates(rows: ti.types.ndarray(ndim=2), inverse: ti.types.ndarray(dt
 
 
 @ti.kernel
+def _add_candidates_owned(rows: ti.types.ndarray(ndim=2), inverse: ti.types.ndarray(dtype=ti.i64, ndim=1),
+                          weights: ti.types.ndarray(ndim=1), k: ti.i32, shards: ti.i32,
+                          out: ti.types.ndarray(ndim=2)):
+    # CPU: float atomics are compare-and-swap loops there, so instead shard s owns the voxels
+    # [M * s / shards, M * (s + 1) / shards) and adds their candidates with plain stores, in candidate order
+    ti.loop_config(block_dim=1)
+    for s in range(shards):
+        first = ti.cast(out.shape[0], ti.i64) * s // shards
+        end = ti.cast(out.shape[0], ti.i64) * (s + 1) // shards
+        for q in range(inverse.shape[0]):
+            voxel = inverse[q]
+            if first <= voxel < end:
+                w = weights[q]
+                for c in range(rows.shape[1]):
+                    out[voxel, c] = out[voxel, c] + rows[q // k, c] * w
+
+
+@ti.kernel
 def _lift_backward(grad_out: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(ndim=2),
                    inverse: ti.types.ndarray(dtype=ti.i64, ndim=1), bins: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                   weights: ti.types.ndarray(ndim=1), k: ti.i32, depth_bins: ti.i32, hw: ti.i32,
-                   need_rows: ti.template(), need_probs: ti.template(), scalar: ti.template(), grad_rows: ti.types.ndarray(ndim=2),
-                   grad_probs: ti.types.ndarray(ndim=1)):
-    # one iteration per pixel: its row of grad_rows and its kept bins of grad_probs are its own
+                   weights: ti.types.ndarray(ndim=1), depth_bins: ti.i32, hw: ti.i32, k: ti.template(),
+                   need_rows: ti.template(), need_probs: ti.template(), scalar: ti.template(),
+                   grad_rows: ti.types.ndarray(ndim=2), grad_probs: ti.types.ndarray(ndim=1)):
+    # one iteration per pixel: its grad_rows row is its own (plain stores, written once); grad_probs takes an
+    # atomic per kept bin, which only -inf / NaN probabilities could make collide
     for t in range(rows.shape[0]):
-        bn = t // hw
-        pix = t - bn * hw
-        for j in range(k):
-            q = t * k + j
-            voxel = inverse[q]
-            if 0 <= voxel < grad_out.shape[0]:
-                w = weights[q]
-                dot = ti.cast(0.0, ti.f64)
-                for c in range(rows.shape[1]):
+        dots = ti.Vector([0.0] * k, dt=ti.f64)
+        for c in range(rows.shape[1]):
+            acc = ti.cast(0.0, ti.f64)
+            feature = rows[t, c]
+            for j in ti.static(range(k)):
+                voxel = inverse[t * k + j]
+                if 0 <= voxel < grad_out.shape[0]:
                     g = grad_out[voxel, c]
-                    if ti.static(need_rows):
-                        grad_rows[t, c] += g * w
-                    if ti.static(need_probs):
-                        dot += rows[t, c] * g
-                if ti.static(need_probs):
-                    grad_probs[(bn * depth_bins + bins[q]) * hw + pix] += ti.cast(dot, scalar)
+                    acc += g * weights[t * k + j]
+                    dots[j] += feature * g
+            if ti.static(need_rows):
+                grad_rows[t, c] = ti.cast(acc, scalar)
+        if ti.static(need_probs):
+            bn = t // hw
+            pix = t - bn * hw
+            for j in ti.static(range(k)):
+                voxel = inverse[t * k + j]
+                if 0 <= voxel < grad_out.shape[0]:
+                    ti.atomic_add(grad_probs[(bn * depth_bins + bins[t * k + j]) * hw + pix], ti.cast(dots[j], scalar))
 
 
 def _scalar(dtype: torch.dtype) -> Any:
@@ -144,7 +167,11 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     out = torch.zeros((unique.shape[0], channels), dtype=rows.dtype, device=device)
     if channels and unique.shape[0]:
         with taichi_runtime.on_device(rows):
-            _add_candidates(rows, inverse, weights, grid.k, out)
+            if device.type == "cuda":
+                _add_candidates(rows, inverse, weights, grid.k, out)
+            else:
+                shards = max(1, min(torch.get_num_threads(), unique.shape[0] // 1024))
+                _add_candidates_owned(rows, inverse, weights, grid.k, shards, out)
     return decode_keys(unique, grid.spatial_shape), out, inverse, bins, weights
 
 
@@ -154,12 +181,12 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
     """Gradients (grad_rows [P, C] or None, grad_probs [B, N, D, H, W] or None); see the reference."""
     need_probs = need_probs and grid.weight_by_prob
     pixels, channels = rows.shape
-    grad_rows = torch.zeros_like(rows) if need_rows else None
+    grad_rows = torch.empty_like(rows) if need_rows else None  # every row is written
     grad_probs = rows.new_zeros(probs_shape) if need_probs else None
-    if pixels and channels and grad_out.shape[0] and (need_rows or need_probs):
+    if pixels and channels and (need_rows or need_probs):
         with taichi_runtime.on_device(rows):
-            _lift_backward(grad_out, rows, inverse, bins, weights, grid.k, probs_shape[2],
-                           probs_shape[3] * probs_shape[4], need_rows, need_probs, _scalar(rows.dtype),
+            _lift_backward(grad_out, rows, inverse, bins, weights, probs_shape[2], probs_shape[3] * probs_shape[4],
+                           grid.k, need_rows, need_probs, _scalar(rows.dtype),
                            grad_rows if need_rows else rows.new_zeros((1, 1)),
                            grad_probs.view(-1) if need_probs else rows.new_zeros(1))
     return grad_rows, grad_probs
