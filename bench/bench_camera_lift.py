@@ -1,18 +1,25 @@
-"""Benchmark camera_lift per backend: forward and forward+backward medians after warm-up.
+"""Benchmark camera_lift and project_points_to_cameras per backend: medians after warm-up.
 
-    python bench/bench_camera_lift.py                      # CPU, batch 1 and 2
+    python bench/bench_camera_lift.py                      # CPU, batch 1 and 2, every backend
     python bench/bench_camera_lift.py --device cuda
 
 Workload of the paper's base camera branch: 6 nuScenes-like cameras (1600x900 images resized by 0.66 and
 cropped to 384x1056), stride-8 features (48x132), D = 118 bins (1-60 m by 0.5 m), C = 128, K = 4, float32,
-default range and voxel size. Also times project_points_to_cameras for a 34k-point sweep per sample.
+default range and voxel size; the depth map projects a 34k-point sweep per sample into the 6 images.
+
+Each backend runs in its own process, ``--rounds`` times in turn (warp, taichi, reference, warp, ...):
+once Taichi's CPU runtime has run in a process, torch's own CPU ops there run several times slower, which
+would make the reference look slow; taking turns spreads the load of other jobs on the machine over all.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -23,6 +30,7 @@ from unilion.autograd.camera_lift import camera_lift, project_points_to_cameras
 IMAGE = (384, 1056)
 STRIDE = 8
 CAMERA_YAWS = (0.0, -55.0, 55.0, 180.0, -110.0, 110.0)  # degrees, front first
+PHASES = ("forward", "fwd+bwd", "depth map")
 
 
 def cameras(batch: int, device: str) -> dict[str, torch.Tensor]:
@@ -47,19 +55,56 @@ def cameras(batch: int, device: str) -> dict[str, torch.Tensor]:
                 bev_aug=torch.eye(4, dtype=torch.float64).expand(batch, 4, 4).to(device))
 
 
-def median_ms(fn: Callable[[], None], repeat: int, warmup: int, device: str) -> tuple[float, float]:
-    """(median, min) wall time of ``fn`` in ms."""
+def time_ms(fn: Callable[[], None], device: str) -> float:
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-    for _ in range(warmup):
-        fn()
     sync()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+    t0 = time.perf_counter()
+    fn()
+    sync()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def measure(backend: str, batch: int, args: argparse.Namespace) -> dict:
+    """{"voxels": M, "times": [[ms per repeat] per phase]} for one backend and batch size."""
+    height, width = IMAGE[0] // STRIDE, IMAGE[1] // STRIDE
+    depth_bins = (1.0, 1.0 + 0.5 * args.bins, 0.5)
+    g = torch.Generator().manual_seed(batch)
+    logits = torch.randn(batch, len(CAMERA_YAWS), args.bins, height, width, generator=g) * 2.0
+    probs = logits.softmax(dim=2).to(args.device)
+    features = torch.randn(batch, len(CAMERA_YAWS), args.channels, height, width, generator=g).to(args.device)
+    cams = cameras(batch, args.device)
+    points = torch.randn(34000 * batch, 5, generator=g) * torch.tensor((20.0, 20.0, 1.0, 1.0, 1.0))
+    points = points.to(args.device)
+    batch_idx = torch.arange(batch).repeat_interleave(34000).to(args.device)
+
+    def lift(p: torch.Tensor, f: torch.Tensor):
+        return camera_lift(p, f, cams["cam2ego"], cams["intrinsics"], cams["img_aug_rot"], cams["img_aug_trans"],
+                           cams["bev_aug"], depth_bins=depth_bins, feature_stride=STRIDE, k=args.k, backend=backend)
+
+    def fwd() -> None:
+        with torch.no_grad():
+            lift(probs, features)
+
+    p_leaf, f_leaf = probs.clone().requires_grad_(), features.clone().requires_grad_()
+    voxels = lift(p_leaf, f_leaf).num_voxels
+    grad = torch.randn(voxels, args.channels, generator=torch.Generator().manual_seed(0)).to(args.device)
+
+    def fwd_bwd() -> None:
+        out = lift(p_leaf, f_leaf)
+        torch.autograd.grad(out.features, (p_leaf, f_leaf), grad)
+
+    def depth_map() -> None:
+        project_points_to_cameras(points, batch_idx, cams["cam2ego"], cams["intrinsics"], cams["img_aug_rot"],
+                                  cams["img_aug_trans"], IMAGE, backend=backend)
+
+    runs = (fwd, fwd_bwd, depth_map)
+    for fn in runs * args.warmup:
         fn()
-        sync()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), min(times)
+    times: list[list[float]] = [[], [], []]
+    for _ in range(args.repeat):
+        for phase, fn in enumerate(runs):
+            times[phase].append(time_ms(fn, args.device))
+    return {"voxels": voxels, "times": times}
 
 
 def main() -> None:
@@ -70,51 +115,42 @@ def main() -> None:
     parser.add_argument("--channels", type=int, default=128)
     parser.add_argument("--bins", type=int, default=118)
     parser.add_argument("--k", type=int, default=4)
-    parser.add_argument("--repeat", type=int, default=10)
+    parser.add_argument("--repeat", type=int, default=5, help="timed repeats per round")
+    parser.add_argument("--rounds", type=int, default=2, help="processes per backend, taking turns")
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.worker:  # one backend, one batch size: print the measurement as JSON
+        print(json.dumps(measure(args.backends[0], args.batch[0], args)))
+        return
+
     height, width = IMAGE[0] // STRIDE, IMAGE[1] // STRIDE
-    depth_bins = (1.0, 1.0 + 0.5 * args.bins, 0.5)
     print(f"camera_lift {args.device} cams={len(CAMERA_YAWS)} features={height}x{width} D={args.bins} "
-          f"C={args.channels} K={args.k} float32; torch threads={torch.get_num_threads()}")
-    print(f"{'backend':<10} {'batch':>5} {'voxels':>8} {'forward ms (median / min)':>26} "
-          f"{'fwd+bwd ms (median / min)':>26} {'depth map ms (median / min)':>28}")
+          f"C={args.channels} K={args.k} float32; torch threads={torch.get_num_threads()}; "
+          f"{args.rounds} rounds x {args.repeat} repeats")
+    print(f"{'backend':<10} {'batch':>5} {'voxels':>8} " + " ".join(f"{p + ' ms (median / min)':>26}" for p in PHASES))
+    passthrough = ["--device", args.device, "--channels", str(args.channels), "--bins", str(args.bins),
+                   "--k", str(args.k), "--repeat", str(args.repeat), "--warmup", str(args.warmup)]
     for batch in args.batch:
-        g = torch.Generator().manual_seed(batch)
-        logits = torch.randn(batch, len(CAMERA_YAWS), args.bins, height, width, generator=g) * 2.0
-        probs = logits.softmax(dim=2).to(args.device)
-        features = torch.randn(batch, len(CAMERA_YAWS), args.channels, height, width, generator=g).to(args.device)
-        grad = None
-        cams = cameras(batch, args.device)
-        points = (torch.randn(34000 * batch, 5, generator=g) * torch.tensor((20.0, 20.0, 1.0, 1.0, 1.0))).to(args.device)
-        batch_idx = torch.arange(batch).repeat_interleave(34000).to(args.device)
+        results: dict[str, dict] = {b: {"voxels": 0, "times": [[], [], []]} for b in args.backends}
+        for _ in range(args.rounds):
+            for backend in args.backends:
+                out = subprocess.run([sys.executable, __file__, "--worker", "--backends", backend, "--batch",
+                                      str(batch), *passthrough], capture_output=True, text=True, check=True)
+                got = json.loads(out.stdout.strip().splitlines()[-1])
+                results[backend]["voxels"] = got["voxels"]
+                for phase in range(3):
+                    results[backend]["times"][phase] += got["times"][phase]
         for backend in args.backends:
-            def lift(p: torch.Tensor, f: torch.Tensor):
-                return camera_lift(p, f, cams["cam2ego"], cams["intrinsics"], cams["img_aug_rot"],
-                                   cams["img_aug_trans"], cams["bev_aug"], depth_bins=depth_bins,
-                                   feature_stride=STRIDE, k=args.k, backend=backend)
-
-            def fwd() -> None:
-                with torch.no_grad():
-                    lift(probs, features)
-
-            p_leaf, f_leaf = probs.clone().requires_grad_(), features.clone().requires_grad_()
-            voxels = lift(p_leaf, f_leaf).num_voxels
-            grad = torch.randn(voxels, args.channels, generator=g).to(args.device)
-
-            def fwd_bwd() -> None:
-                out = lift(p_leaf, f_leaf)
-                torch.autograd.grad(out.features, (p_leaf, f_leaf), grad)
-
-            def depth_map() -> None:
-                project_points_to_cameras(points, batch_idx, cams["cam2ego"], cams["intrinsics"],
-                                          cams["img_aug_rot"], cams["img_aug_trans"], IMAGE, backend=backend)
-
-            f_med, f_min = median_ms(fwd, args.repeat, args.warmup, args.device)
-            fb_med, fb_min = median_ms(fwd_bwd, args.repeat, args.warmup, args.device)
-            d_med, d_min = median_ms(depth_map, args.repeat, args.warmup, args.device)
-            print(f"{backend:<10} {batch:>5} {voxels:>8} {f_med:>15.2f} / {f_min:>8.2f} "
-                  f"{fb_med:>15.2f} / {fb_min:>8.2f} {d_med:>17.2f} / {d_min:>8.2f}", flush=True)
+            cells = " ".join(f"{statistics.median(t):>15.2f} / {min(t):>8.2f}" for t in results[backend]["times"])
+            print(f"{backend:<10} {batch:>5} {results[backend]['voxels']:>8} {cells}", flush=True)
+        if "reference" in results:
+            reference = results["reference"]["times"]
+            for backend in args.backends:
+                if backend != "reference":
+                    ratios = " ".join(f"{statistics.median(r) / statistics.median(t):>15.1f}x / {min(r) / min(t):>7.1f}x"
+                                      for r, t in zip(reference, results[backend]["times"]))
+                    print(f"{'speedup':<10} {backend:>14} {ratios}  (reference / backend)", flush=True)
 
 
 if __name__ == "__main__":

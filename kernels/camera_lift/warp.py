@@ -54,24 +54,27 @@ def _candidates_kernel(k: int, scalar_name: str) -> Any:
     bins_t = wp.types.vector(length=k, dtype=wp.int32)
 
     @wp.kernel(module="unique", module_options={**_GEOMETRY_OPTIONS, "max_unroll": max(16, k)})
-    def lift_candidates(offset: int, probs: wp.array3d(dtype=scalar), params: wp.array2d(dtype=wp.float64), cams: int,
-                        width: int, pixel_step: wp.vec2d, depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d,
-                        upper: wp.vec3d, shape_xyz: wp.vec3l, weight_by_prob: int,
-                        keys: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32),
+    def lift_candidates(offset: int, probs: wp.array(dtype=scalar), depth_bins: int, hw: int,
+                        params: wp.array2d(dtype=wp.float64), cams: int, width: int, pixel_step: wp.vec2d,
+                        depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d, upper: wp.vec3d, shape_xyz: wp.vec3l,
+                        weight_by_prob: int, keys: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32),
                         weights: wp.array(dtype=scalar)):
-        # probs [B*N, D, H*W]; one thread per (b*N + n, pixel)
+        # probs flat over [B*N, D, H*W]; one thread per (b*N + n, pixel)
         t, _ = wp.tid()
         t += offset
-        hw = probs.shape[2]
         bn = t // hw
         pix = t - bn * hw
         best = values_t(-scalar(wp.inf))
         best_bin = bins_t()
         for j in range(k):
             best_bin[j] = j  # only -inf / NaN probabilities leave a slot unfilled: keep its bin valid
-        for d in range(probs.shape[1]):
-            p = probs[bn, d, pix]
-            if p > best[k - 1]:  # strict: a later (higher) bin never displaces an equal one
+        threshold = best[k - 1]
+        # a while loop with a running index: Warp's range() loops cost about twice as much on the CPU here
+        d = int(0)
+        index = bn * depth_bins * hw + pix
+        while d < depth_bins:
+            p = probs[index]
+            if p > threshold:  # strict: a later (higher) bin never displaces an equal one
                 carry = p
                 carry_bin = d
                 moving = int(0)
@@ -84,6 +87,9 @@ def _candidates_kernel(k: int, scalar_name: str) -> Any:
                         carry = held
                         carry_bin = held_bin
                         moving = 1
+                threshold = best[k - 1]
+            d += 1
+            index += hw
 
         row = pix // width
         u = wp.float64(pix - row * width) * pixel_step[1]
@@ -111,7 +117,7 @@ def _candidates_kernel(k: int, scalar_name: str) -> Any:
 
 @functools.cache
 def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
-    """(add, backward) row kernels for rows of ``width``-vectors of ``scalar_name`` and k candidates a pixel."""
+    """(sum, backward) row kernels for rows of ``width``-vectors of ``scalar_name`` and k candidates a pixel."""
     scalar = getattr(wp, scalar_name)
     row_t = wp.types.vector(length=width, dtype=scalar)
     voxels_t = wp.types.vector(length=k, dtype=wp.int32)
@@ -119,20 +125,29 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
     options = {"enable_backward": False, "max_unroll": max(16, k)}
 
     @wp.kernel(module="unique", module_options=options)
-    def add_candidates(first: wp.int64, end: wp.int64, rows: wp.array2d(dtype=row_t),
-                       inverse: wp.array(dtype=wp.int64), weights: wp.array(dtype=scalar), lanes: int,
-                       out: wp.array2d(dtype=row_t)):
-        # one thread per (candidate, lane), adding only into voxels [first, end): concurrent CPU shards own
-        # disjoint voxel ranges (Warp's CPU atomics are plain adds), and each shard adds in candidate order,
-        # so the sums are the same however many shards run. lanes > 1 (CUDA) add disjoint channels.
-        q, lane = wp.tid()
-        voxel = inverse[q]
-        if voxel >= first and voxel < end:
+    def sum_candidates(offset: int, order: wp.array(dtype=wp.int32), starts: wp.array(dtype=wp.int32),
+                       counts: wp.array(dtype=wp.int32), rows: wp.array2d(dtype=row_t),
+                       weights: wp.array(dtype=scalar), lanes: int, out: wp.array2d(dtype=row_t)):
+        # one thread per (voxel, lane): the voxel's row is the weighted sum of its candidates' feature rows,
+        # written by its own lanes (no atomics, no zero-initialised output)
+        m, lane = wp.tid()
+        m += offset
+        first = starts[m]
+        last = first + counts[m]
+        c = lane
+        while c < rows.shape[1]:  # while, not range(): cheaper loops on the CPU
+            out[m, c] = row_t()
+            c += lanes
+        i = first
+        while i < last:
+            q = order[i]
             r = q // k
             w = weights[q]
-            s = wp.int32(voxel)
-            for c in range(lane, rows.shape[1], lanes):
-                wp.atomic_add(out, s, c, rows[r, c] * w)
+            c = lane
+            while c < rows.shape[1]:
+                out[m, c] = out[m, c] + rows[r, c] * w
+                c += lanes
+            i += 1
 
     @wp.kernel(module="unique", module_options=options)
     def backward(offset: int, grad_out: wp.array2d(dtype=row_t), rows: wp.array2d(dtype=row_t),
@@ -150,7 +165,8 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
             voxel[j] = wp.where(v >= wp.int64(0), wp.int32(v), -1)
             w[j] = weights[t * k + j]
         dots = weights_t()
-        for c in range(lane, rows.shape[1], lanes):
+        c = lane
+        while c < rows.shape[1]:
             acc = row_t()
             feature = rows[t, c]
             for j in range(k):
@@ -160,6 +176,7 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
                     dots[j] = dots[j] + wp.dot(feature, g)
             if need_rows == 1:
                 grad_rows[t, c] = acc
+            c += lanes
         if need_probs == 1:
             bn = t // hw
             pix = t - bn * hw
@@ -167,7 +184,7 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
                 if voxel[j] >= 0:
                     wp.atomic_add(grad_probs, (bn * depth_bins + bins[t * k + j]) * hw + pix, dots[j])
 
-    return add_candidates, backward
+    return sum_candidates, backward
 
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -203,6 +220,19 @@ def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like
     _run(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:])], like)
 
 
+@wp.kernel
+def group_by_voxel(inverse: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.int32),
+                   filled: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32)):
+    """Candidates grouped by voxel (a counting sort): order[starts[v] ...] lists voxel v's candidates.
+
+    In candidate order on the CPU (one thread), in atomic order on CUDA."""
+    q = wp.tid()
+    voxel = inverse[q]
+    if voxel >= wp.int64(0):
+        v = wp.int32(voxel)
+        order[starts[v] + wp.atomic_add(filled, v, 1)] = q
+
+
 def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
     """A contiguous [R, C] float tensor as a Warp [R, C / w] array of w-vectors (16 bytes where C allows)."""
     rows, channels = tensor.shape
@@ -230,23 +260,27 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     z_size, y_size, x_size = grid.spatial_shape
     shape_xyz = wp.vec3l(x_size, y_size, z_size)
     _launch_pixels(_candidates_kernel(grid.k, _scalar_name(rows.dtype)), pixels, 1,
-                   [wc.arr(depth_probs.view(batch * cams, depth_bins, height * width)), wc.arr(params), cams, width,
+                   [wc.arr(depth_probs.view(-1)), depth_bins, height * width, wc.arr(params), cams, width,
                     wp.vec2d(*grid.pixel_step), wp.vec2d(grid.depth_start, grid.depth_step),
                     wp.vec3d(*grid.range_min), wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size),
                     shape_xyz, int(grid.weight_by_prob), wc.arr(keys), wc.arr(bins), wc.arr(weights)], rows)
 
-    unique, inverse, _ = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
-    coords = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=device)
-    wc.launch(wc.decode_keys, unique.shape[0], [wc.arr(unique), shape_xyz, wc.arr(coords)], rows)
-    out = torch.zeros((unique.shape[0], channels), dtype=rows.dtype, device=device)
-    if channels and unique.shape[0]:
+    unique, inverse, counts = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
+    m = unique.shape[0]
+    coords = torch.empty((m, 4), dtype=torch.int32, device=device)
+    wc.launch(wc.decode_keys, m, [wc.arr(unique), shape_xyz, wc.arr(coords)], rows)
+    out = torch.empty((m, channels), dtype=rows.dtype, device=device)
+    if channels and m:
+        # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels
+        starts, total = wc.exclusive_scan(counts)
+        order = torch.empty(total, dtype=torch.int32, device=device)
+        filled = torch.zeros(m, dtype=torch.int32, device=device)
+        wc.launch(group_by_voxel, q, [wc.arr(inverse), wc.arr(starts), wc.arr(filled), wc.arr(order)], rows)
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
-        add, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
-        m = unique.shape[0]
-        shards = _shards(rows, m)
-        inputs = [row_vectors, wc.arr(inverse), wc.arr(weights), lanes, _rows(out)[0]]
-        _run(add, [((q, lanes), [m * i // shards, m * (i + 1) // shards, *inputs]) for i in range(shards)], rows)
+        summed, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+        _launch_pixels(summed, m, lanes, [wc.arr(order), wc.arr(starts), wc.arr(counts), row_vectors,
+                                          wc.arr(weights), lanes, _rows(out)[0]], rows)
     return coords, out, inverse, bins, weights
 
 
