@@ -112,7 +112,7 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     out_index = valid.nonzero()[:, 1]  # row-major: offset-major, sorted by output
     in_index = table[valid].long()
     _stats["builds"] += 1
-    return KernelMap(size, dil, shape, Rulebook(table, in_index, out_index, tuple(starts)))
+    return KernelMap(size, dil, shape, Rulebook(table, in_index, out_index, tuple(starts), {}))
 
 
 # Kernel-map cache: coords tensor -> {(indice_key, kernel_size, dilation, spatial_shape): KernelMap}. Entries

@@ -63,8 +63,9 @@ def test_backends_match_reference(backend, device, kernel_size, dilation, num):
     coords, x, w, b = make_case(num, kernel_size=kernel_size, seed=num, dtype=torch.float32, device=device)
     kmap = sc.build_kernel_map(coords, SHAPE, kernel_size, dilation, backend=backend)
     want_map = sc.build_kernel_map(coords.cpu(), SHAPE, kernel_size, dilation, backend="reference")
-    for got, want in zip(kmap.rulebook, want_map.rulebook):
-        assert torch.equal(got.cpu(), want) if isinstance(got, torch.Tensor) else got == want
+    for got, want in zip(kmap.rulebook[:3], want_map.rulebook[:3]):
+        assert torch.equal(got.cpu(), want)
+    assert kmap.rulebook.starts == want_map.rulebook.starts
     grad = torch.randn(x.shape[0], w.shape[-1], device=device)
     results = []
     for name, m in ((backend, kmap), ("reference", sc.build_kernel_map(coords, SHAPE, kernel_size, dilation))):
@@ -99,31 +100,38 @@ def test_half_dtypes(backend, device, dtype):
     torch.testing.assert_close(out.double().cpu(), want, rtol=2e-2, atol=2e-2)
 
 
-def test_blocked_driver_with_small_blocks_and_every_row_kernel():
-    """The CUDA row kernels (Warp, Taichi) run on the CPU too: check them and multi-block offsets."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_drivers_with_every_row_kernel(dtype):
+    """The fast drivers on the CPU, with small tiles and blocks, and the CUDA row kernels (Warp, Taichi) too."""
     from unilion.kernels.subm_conv import taichi as taichi_backend
     from unilion.kernels.subm_conv import warp as warp_backend
 
     coords, x, w, b = make_case(500, c_in=6, c_out=3, seed=11, dtype=torch.float32)
     kmap = sc.build_kernel_map(coords, SHAPE)
     flat = w.reshape(27, 6, 3)
-    want = reference.forward(x, flat, b, kmap.rulebook)
     g = torch.randn(x.shape[0], 3)
-    want_grads = reference.backward(g, x, flat, kmap.rulebook, True, True)
+    xd, fd, bd, gd = x.to(dtype), flat.to(dtype), b.to(dtype), g.to(dtype)
+    # The float32 reference of the rounded inputs; half types then differ by their GEMM outputs' rounding.
+    want = reference.forward(xd.float(), fd.float(), bd.float(), kmap.rulebook)
+    want_x, want_w = reference.backward(gd.float(), xd.float(), fd.float(), kmap.rulebook, True, True)
+    rel = 1e-5 if dtype == torch.float32 else 1e-2
+
+    def close(got, expected):
+        torch.testing.assert_close(got.float(), expected, rtol=rel, atol=rel * float(expected.abs().max()))
+
+    for tile in (16, 100, 4096):
+        close(reference.tiled_forward(xd, fd, bd, kmap.rulebook, tile), want)
+        close(reference.tiled_forward(gd, reference.transposed_weight(fd), None, kmap.rulebook, tile), want_x)
     rows = [(reference.torch_gather, reference.torch_scatter_add),
-            (warp_backend.warp_gather, warp_backend.warp_scatter_add),
-            (taichi_backend.taichi_gather, taichi_backend.taichi_scatter_add)]
+            (warp_backend.warp_gather, warp_backend.warp_scatter_add)]
+    if dtype == torch.float32:  # Taichi's row kernels take float32 / float64 only
+        rows.append((taichi_backend.taichi_gather, taichi_backend.taichi_scatter_add))
     for gather, scatter_add in rows:
         for block in (7, 1 << 20):
-            got = reference.blocked_forward(x, flat, b, kmap.rulebook, gather, scatter_add, block)
-            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-            grads = reference.blocked_backward(g, x, flat, kmap.rulebook, True, True, gather, scatter_add, block)
-            for got_grad, want_grad in zip(grads, want_grads):
-                torch.testing.assert_close(got_grad, want_grad, rtol=1e-5, atol=1e-5)
-    half = x.half()
-    got = reference.blocked_forward(half, flat.half(), b.half(), kmap.rulebook, warp_backend.warp_gather,
-                                    warp_backend.warp_scatter_add, 7)
-    torch.testing.assert_close(got.float(), want, rtol=2e-2, atol=2e-2)
+            close(reference.offset_blocks_forward(xd, fd, bd, kmap.rulebook, gather, scatter_add, block), want)
+            close(reference.offset_blocks_forward(gd, reference.transposed_weight(fd), None, kmap.rulebook, gather,
+                                                  scatter_add, block), want_x)
+            close(reference.weight_grad(gd, xd, kmap.rulebook, gather, block), want_w)
 
 
 # spconv (optional, CPU build) ---------------------------------------------------------------------------------

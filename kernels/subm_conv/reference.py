@@ -22,6 +22,7 @@ Weights are [K, C_in, C_out] here (``weight[kz, ky, kx, C_in, C_out]`` flattened
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -34,18 +35,20 @@ Int3 = tuple[int, int, int]
 RowGather = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
 # scatter_add(dst [M, C], index int64 [m], src [m, C]): dst[index[i]] += src[i] (index entries distinct)
 RowScatterAdd = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
-RowKernels = Callable[[torch.Tensor], tuple[RowGather, RowScatterAdd]]
 _HALF = (torch.float16, torch.bfloat16)
-CPU_BLOCK_ELEMENTS = 1 << 21
+CPU_TILE_ELEMENTS = 1 << 18  # output rows x channels per CPU tile
+CPU_BLOCK_ELEMENTS = 1 << 21  # rows x channels per block buffer of the CPU weight gradient (8 MB of float32)
 
 
 class Rulebook(NamedTuple):
-    """The pairs of one coordinate set (see the module docstring)."""
+    """The pairs of one coordinate set (see the module docstring); ``cache`` holds schedules derived from them
+    (e.g. the CPU driver's ``TilePlan``)."""
 
     neighbors: torch.Tensor
     in_index: torch.Tensor
     out_index: torch.Tensor
     starts: tuple[int, ...]
+    cache: dict
 
 
 def kernel_offsets(kernel_size: Int3, dilation: Int3) -> list[Int3]:
@@ -133,7 +136,19 @@ def _upcast(t: torch.Tensor) -> torch.Tensor:
     return t.float() if t.dtype in _HALF else t
 
 
-# The blocked driver -------------------------------------------------------------------------------------------
+# The fast drivers -----------------------------------------------------------------------------------------------
+#
+# Shared by the Warp and Taichi backends. GEMMs are torch's (MKL / cuBLAS), in the features' dtype; the sum over
+# offsets is in ``accumulation_dtype``. The gradient of the features is the forward of the transposed problem
+# (``transposed_weight``: offset o of the transposed problem is the mirror of o, its weight transposed), so it
+# reuses the forward drivers and their rulebook as it is.
+#
+# - ``offset_blocks_forward`` (CUDA): per offset, gather -> GEMM -> scatter-add with the backend's row kernels.
+# - ``tiled_forward`` (CPU): per tile of output rows, one gather of every offset's input rows, one GEMM per
+#   offset, and the sum over offsets as one sparse (CSR) x dense product into the tile. This CPU's memory
+#   bandwidth (~15 GB/s) rivals its GEMM time, and scatter-adding offset by offset re-reads and re-writes
+#   every output row once per offset; the tile keeps the outputs and the block buffers in cache and writes
+#   each output once (measured ~1.4x faster than per-offset blocks on 1e5 x 128 voxels).
 
 
 def torch_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
@@ -144,97 +159,196 @@ def torch_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor)
     dst.index_add_(0, index, src.to(dst.dtype))
 
 
-def block_rows(t: torch.Tensor, channels: int) -> int:
-    """Pairs per block: on the CPU 2M elements (8 MB of float32) per block buffer, which then stay cache
-    resident; on CUDA one block per offset (the GEMMs are large enough and launches are fewer)."""
-    return 1 << 62 if t.device.type == "cuda" else max(1, CPU_BLOCK_ELEMENTS // max(channels, 1))
-
-
 def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
-    """Outputs accumulate over offsets in float32 for float16/bfloat16 (each offset's GEMM runs in the input dtype)."""
+    """float32 for float16/bfloat16, else ``dtype``."""
     return torch.float32 if dtype in _HALF else dtype
 
 
-def blocked_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
-                    gather: RowGather, scatter_add: RowScatterAdd, block_rows: int) -> torch.Tensor:
-    """``forward`` as gather -> GEMM -> scatter-add over blocks of at most ``block_rows`` pairs.
+def transposed_weight(weight: torch.Tensor) -> torch.Tensor:
+    """[K, C_in, C_out] -> [K, C_out, C_in] with offset o holding weight[K - 1 - o].T."""
+    return weight.flip(0).transpose(1, 2).contiguous()
 
-    The two block buffers are reused for every block (on the CPU they then stay in cache and are never
-    page-faulted again); the GEMMs are torch's (MKL / cuBLAS) in the features' dtype, the sum over offsets is
-    in ``accumulation_dtype``. features [N, C_in], weight [K, C_in, C_out] (same dtype), bias [C_out] | None.
-    """
-    acc = accumulation_dtype(features.dtype)
-    centre = weight.shape[0] // 2
-    if bias is not None and acc == features.dtype:
-        out = torch.addmm(bias, features, weight[centre])
+
+def _centre(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
+    """out = features @ weight[centre] (+ bias), out in the accumulation dtype."""
+    centre = weight[weight.shape[0] // 2]
+    if out.dtype == features.dtype:
+        if bias is None:
+            torch.mm(features, centre, out=out)
+        else:
+            torch.addmm(bias, features, centre, out=out)
     else:
-        out = (features @ weight[centre]).to(acc)
+        out.copy_(features @ centre)
         if bias is not None:
-            out += bias.to(acc)
-    rows = min(block_rows, max(rulebook.starts[o + 1] - rulebook.starts[o] for o in range(weight.shape[0])))
-    if rows == 0:
-        return out.to(features.dtype)
-    gathered = features.new_empty((rows, features.shape[1]))
-    product = features.new_empty((rows, weight.shape[2]))
-    for o in range(weight.shape[0]):
-        in_o, out_o = _pairs(rulebook, o)
-        for a in range(0, in_o.shape[0], rows):
-            m = min(rows, in_o.shape[0] - a)
-            gather(features, in_o[a:a + m], gathered[:m])
-            torch.mm(gathered[:m], weight[o], out=product[:m])
-            scatter_add(out, out_o[a:a + m], product[:m])
+            out += bias.to(out.dtype)
+
+
+def _largest_offset(rulebook: Rulebook) -> int:
+    s = rulebook.starts
+    return max(s[o + 1] - s[o] for o in range(len(s) - 1))
+
+
+def offset_blocks_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                          rulebook: Rulebook, gather: RowGather, scatter_add: RowScatterAdd,
+                          block_rows: int = 1 << 62) -> torch.Tensor:
+    """``forward`` as gather -> GEMM -> scatter-add per offset, in blocks of at most ``block_rows`` pairs (the two
+    block buffers are reused). features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None."""
+    out = torch.empty((features.shape[0], weight.shape[2]), dtype=accumulation_dtype(features.dtype),
+                      device=features.device)
+    _centre(features, weight, bias, out)
+    rows = min(block_rows, _largest_offset(rulebook))
+    if rows:
+        gathered = features.new_empty((rows, features.shape[1]))
+        product = features.new_empty((rows, weight.shape[2]))
+        for o in range(weight.shape[0]):
+            in_o, out_o = _pairs(rulebook, o)
+            for a in range(0, in_o.shape[0], rows):
+                m = min(rows, in_o.shape[0] - a)
+                gather(features, in_o[a:a + m], gathered[:m])
+                torch.mm(gathered[:m], weight[o], out=product[:m])
+                scatter_add(out, out_o[a:a + m], product[:m])
     return out.to(features.dtype)
 
 
-def blocked_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
-                     need_features: bool, need_weight: bool, gather: RowGather, scatter_add: RowScatterAdd,
-                     block_rows: int) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-    """``backward`` over blocks of pairs; each block's gather of ``grad_out`` serves both gradients."""
+class Tile(NamedTuple):
+    """Output rows [start, end) of the CPU driver's schedule and their pairs, offset-major (sorted by output
+    within an offset): in_index int64 [m]; pieces (offset, first, last) ranges of those m pairs;
+    crow int64 [end - start + 1] / col int64 [m]: the CSR 0/1 matrix summing the m pair rows per output row."""
+
+    start: int
+    end: int
+    in_index: torch.Tensor
+    pieces: list[tuple[int, int, int]]
+    crow: torch.Tensor
+    col: torch.Tensor
+
+
+class TilePlan(NamedTuple):
+    tile_rows: int
+    max_pairs: int  # the most pairs of one tile
+    tiles: list[Tile]
+
+
+def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
+    """The rulebook regrouped by tiles of ``tile_rows`` output rows (built once per tile size, cached in
+    ``rulebook.cache``)."""
+    cached = rulebook.cache.get(("tiles", tile_rows))
+    if cached is not None:
+        return cached
+    # From the neighbour table, without sorting: pairs of tile t are those of its columns, (tile, offset, output)
+    # ordered; a pair's CSR column is its row in the tile's block, listed per output in offset order.
+    num_offsets, n = rulebook.neighbors.shape
+    num_tiles = -(-n // tile_rows)
+    table = torch.full((num_offsets, num_tiles * tile_rows), -1, dtype=torch.int64)
+    table[:, :n] = rulebook.neighbors
+    table[num_offsets // 2] = -1  # the centre is done apart
+    valid = table >= 0
+    by_tile = valid.view(num_offsets, num_tiles, tile_rows)
+    per_piece = by_tile.sum(2).T  # [tiles, K]
+    piece_start = torch.cumsum(per_piece.reshape(-1), 0).view(num_tiles, num_offsets) - per_piece  # global
+    tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
+    tile_start[1:] = torch.cumsum(per_piece.sum(1), 0)
+    rank = (torch.cumsum(by_tile, 2) - 1).view(num_offsets, -1)  # of each pair within its (tile, offset) piece
+    position = piece_start.T.repeat_interleave(tile_rows, 1) - tile_start[:-1].repeat_interleave(tile_rows) + rank
+    in_tiled = table.view(num_offsets, num_tiles, tile_rows).transpose(0, 1)[by_tile.transpose(0, 1)]
+    col = position.T[valid.T]
+    row_start = torch.zeros(n + 1, dtype=torch.int64)
+    row_start[1:] = torch.cumsum(valid.sum(0)[:n], 0)
+    per_piece, tile_start = per_piece.tolist(), tile_start.tolist()
+    tiles = []
+    for t in range(num_tiles):
+        a, b = t * tile_rows, min(n, (t + 1) * tile_rows)
+        p0, p1 = tile_start[t], tile_start[t + 1]
+        pieces, p = [], 0
+        for o, m in enumerate(per_piece[t]):
+            if m:
+                pieces.append((o, p, p + m))
+                p += m
+        tiles.append(Tile(a, b, in_tiled[p0:p1], pieces, row_start[a:b + 1] - row_start[a], col[p0:p1]))
+    plan = TilePlan(tile_rows, max((p1 - p0 for p0, p1 in zip(tile_start, tile_start[1:])), default=0), tiles)
+    rulebook.cache[("tiles", tile_rows)] = plan
+    return plan
+
+
+def tile_rows_for(channels: int) -> int:
+    """Output rows per CPU tile: 2^18 elements of the widest row (2048 rows at 128 channels)."""
+    return max(64, CPU_TILE_ELEMENTS // max(channels, 1))
+
+
+def tiled_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
+                  tile_rows: int) -> torch.Tensor:
+    """``forward`` by tiles of output rows (see the section comment), on the CPU."""
+    dtype, acc = features.dtype, accumulation_dtype(features.dtype)
+    plan = tile_plan(rulebook, tile_rows)
+    rows = plan.max_pairs
+    out = torch.empty((features.shape[0], weight.shape[2]), dtype=acc)
+    gathered = features.new_empty((rows, features.shape[1]))
+    product = features.new_empty((rows, weight.shape[2]))
+    product_acc = product if acc == dtype else torch.empty((rows, weight.shape[2]), dtype=acc)
+    ones = torch.ones(rows, dtype=acc)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        for tile in plan.tiles:
+            a, b, m = tile.start, tile.end, tile.in_index.shape[0]
+            _centre(features[a:b], weight, bias, out[a:b])
+            if m == 0:
+                continue
+            torch.index_select(features, 0, tile.in_index, out=gathered[:m])
+            for o, p, q in tile.pieces:
+                torch.mm(gathered[p:q], weight[o], out=product[p:q])
+            if product_acc is not product:
+                product_acc[:m].copy_(product[:m])
+            summing = torch.sparse_csr_tensor(tile.crow, tile.col, ones[:m], size=(b - a, m), check_invariants=False)
+            out[a:b].addmm_(summing, product_acc[:m])
+    return out.to(dtype)
+
+
+def weight_grad(grad_out: torch.Tensor, features: torch.Tensor, rulebook: Rulebook, gather: RowGather,
+                block_rows: int = 1 << 62) -> torch.Tensor:
+    """grad weight [K, C_in, C_out] (features' dtype): per offset, sum over its pairs of x[in]^T grad_out[out],
+    in blocks of ``block_rows`` pairs."""
+    num_offsets = len(rulebook.starts) - 1
     acc = accumulation_dtype(features.dtype)
-    centre = weight.shape[0] // 2
-    grad_x = (grad_out @ weight[centre].T).to(acc) if need_features else None
-    grad_w = torch.zeros(weight.shape, dtype=acc, device=weight.device) if need_weight else None
-    if need_weight:
-        grad_w[centre] = (features.T @ grad_out).to(acc)
-    rows = min(block_rows, max(rulebook.starts[o + 1] - rulebook.starts[o] for o in range(weight.shape[0])))
-    if rows and (need_features or need_weight):
+    grad = torch.zeros((num_offsets, features.shape[1], grad_out.shape[1]), dtype=acc, device=features.device)
+    grad[num_offsets // 2] = (features.T @ grad_out).to(acc)
+    rows = min(block_rows, _largest_offset(rulebook))
+    if rows:
+        x_rows = features.new_empty((rows, features.shape[1]))
         g_rows = grad_out.new_empty((rows, grad_out.shape[1]))
-        x_rows = features.new_empty((rows, features.shape[1])) if need_weight else None
-        product = features.new_empty((rows, features.shape[1])) if need_features else None
-        for o in range(weight.shape[0]):
+        for o in range(num_offsets):
             in_o, out_o = _pairs(rulebook, o)
-            w_t = weight[o].T
             for a in range(0, in_o.shape[0], rows):
                 m = min(rows, in_o.shape[0] - a)
+                gather(features, in_o[a:a + m], x_rows[:m])
                 gather(grad_out, out_o[a:a + m], g_rows[:m])
-                if need_weight:
-                    gather(features, in_o[a:a + m], x_rows[:m])
-                    if acc == features.dtype:
-                        grad_w[o].addmm_(x_rows[:m].T, g_rows[:m])
-                    else:
-                        grad_w[o] += (x_rows[:m].T @ g_rows[:m]).to(acc)
-                if need_features:
-                    torch.mm(g_rows[:m], w_t, out=product[:m])
-                    scatter_add(grad_x, in_o[a:a + m], product[:m])
-    return (None if grad_x is None else grad_x.to(features.dtype),
-            None if grad_w is None else grad_w.to(weight.dtype))
+                if acc == features.dtype:
+                    grad[o].addmm_(x_rows[:m].T, g_rows[:m])
+                else:
+                    grad[o] += (x_rows[:m].T @ g_rows[:m]).to(acc)
+    return grad.to(features.dtype)
 
 
-def blocked_functions(row_kernels: RowKernels) -> tuple[Callable[..., torch.Tensor], Callable[..., tuple]]:
-    """``(forward, backward)`` with ``forward``'s / ``backward``'s signatures, running the blocked driver with the
-    row kernels ``row_kernels(features)`` picks for the features' device and dtype."""
+def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, RowScatterAdd] | None]
+                     ) -> tuple[Callable[..., torch.Tensor], Callable[..., tuple]]:
+    """``(forward, backward)`` with ``forward``'s / ``backward``'s signatures: on CUDA the per-offset driver with
+    the row kernels ``cuda_rows(features)`` returns (torch's where it returns None), on the CPU the tiled one."""
 
-    def blocked(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook
-                ) -> torch.Tensor:
-        gather, scatter_add = row_kernels(features)
-        rows = block_rows(features, max(weight.shape[1], weight.shape[2]))
-        return blocked_forward(features, weight, bias, rulebook, gather, scatter_add, rows)
+    def rows_of(t: torch.Tensor) -> tuple[RowGather, RowScatterAdd]:
+        return (cuda_rows(t) if t.device.type == "cuda" else None) or (torch_gather, torch_scatter_add)
 
-    def blocked_grad(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
-                     need_features: bool, need_weight: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        gather, scatter_add = row_kernels(features)
-        rows = block_rows(features, max(weight.shape[1], weight.shape[2]))
-        return blocked_backward(grad_out, features, weight, rulebook, need_features, need_weight, gather,
-                                scatter_add, rows)
+    def fast_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook
+                     ) -> torch.Tensor:
+        if features.device.type == "cpu":
+            return tiled_forward(features, weight, bias, rulebook, tile_rows_for(max(weight.shape[1:])))
+        return offset_blocks_forward(features, weight, bias, rulebook, *rows_of(features))
 
-    return blocked, blocked_grad
+    def fast_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
+                      need_features: bool, need_weight: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        grad_x = fast_forward(grad_out, transposed_weight(weight), None, rulebook) if need_features else None
+        grad_w = None
+        if need_weight:
+            block = CPU_BLOCK_ELEMENTS // max(weight.shape[1:]) if features.device.type == "cpu" else 1 << 62
+            grad_w = weight_grad(grad_out, features, rulebook, rows_of(features)[0], block)
+        return grad_x, grad_w
+
+    return fast_forward, fast_backward

@@ -6,7 +6,7 @@ Neighbour table: the voxel keys are radix-sorted with their positions; one binar
 for the K // 2 offsets before the centre, each hit also written as the mirror offset's pair (as the Warp
 backend does). On the CPU the row gathers and scatter-adds are torch's (multi-threaded and vectorised:
 several times faster than these kernels measured on 1e5 x 128 rows); on CUDA they are the kernels below
-(float32 / float64 / float16; bfloat16, which Taichi lacks, goes through torch).
+(float32 / float64; half types go through torch's).
 """
 
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
@@ -19,7 +19,7 @@ from unilion.kernels.subm_conv import reference
 from unilion.kernels.subm_conv.reference import Int3
 from unilion.kernels.taichi_sort import radix_sort
 
-_TAICHI_ROW_DTYPES = (torch.float16, torch.float32, torch.float64)
+_TAICHI_ROW_DTYPES = (torch.float32, torch.float64)
 
 
 @ti.kernel
@@ -131,10 +131,8 @@ def taichi_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor
             _scatter_add_rows(src, index, dst)
 
 
-def _row_kernels(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd]:
-    if features.device.type == "cuda" and features.dtype in _TAICHI_ROW_DTYPES:
-        return taichi_gather, taichi_scatter_add
-    return reference.torch_gather, reference.torch_scatter_add
+def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd] | None:
+    return (taichi_gather, taichi_scatter_add) if features.dtype in _TAICHI_ROW_DTYPES else None
 
 
-forward, backward = reference.blocked_functions(_row_kernels)
+forward, backward = reference.driver_functions(_cuda_rows)

@@ -139,10 +139,8 @@ def warp_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) 
     wc.launch(scatter_add_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(dst)], src)
 
 
-def _row_kernels(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd]:
-    if features.device.type == "cuda":
-        return warp_gather, warp_scatter_add
-    return reference.torch_gather, reference.torch_scatter_add
+def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd]:
+    return warp_gather, warp_scatter_add
 
 
-forward, backward = reference.blocked_functions(_row_kernels)
+forward, backward = reference.driver_functions(_cuda_rows)
