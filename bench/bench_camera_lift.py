@@ -148,8 +148,9 @@ def main() -> None:
             reference = results["reference"]["times"]
             for backend in args.backends:
                 if backend != "reference":
-                    ratios = " ".join(f"{statistics.median(r) / statistics.median(t):>15.1f}x / {min(r) / min(t):>7.1f}x"
-                                      for r, t in zip(reference, results[backend]["times"]))
+                    ratios = " ".join(
+                        f"{statistics.median(r) / statistics.median(t):>15.1f}x / {min(r) / min(t):>7.1f}x"
+                        for r, t in zip(reference, results[backend]["times"]))
                     print(f"{'speedup':<10} {backend:>14} {ratios}  (reference / backend)", flush=True)
 
 

@@ -57,7 +57,8 @@ def top_k_bins(depth_probs: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.T
     return bins.gather(1, order).reshape(-1), kept.reshape(-1)
 
 
-def candidate_keys(bins: torch.Tensor, params: torch.Tensor, shape: tuple[int, ...], grid: LiftGrid) -> torch.Tensor:
+def candidate_keys(bins: torch.Tensor, params: torch.Tensor, shape: tuple[int, ...], grid: LiftGrid
+                   ) -> torch.Tensor:
     """Voxel key of every candidate, int64 [Q] (-1 outside the range). shape: (B, N, D, H, W) of the probs."""
     batch, cams, _, height, width = shape
     k = grid.k

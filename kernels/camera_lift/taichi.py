@@ -2,9 +2,9 @@
 
 The same plan as the Warp backend: one kernel per (batch, camera, pixel) for top-K selection (an unrolled
 insertion list), unprojection and the voxel key; the sort-based Taichi unique; a row scatter (atomic on
-CUDA, voxel-range owned shards with plain adds on the CPU); a per-pixel backward. Geometry is float64 in the reference's operation order (Taichi runs with fast_math off,
-so nothing is contracted into fused multiply-adds). Probabilities are compared in float64 (exact for
-float32 inputs, so the order is the same).
+CUDA, voxel-range owned shards with plain adds on the CPU); a per-pixel backward. Geometry is float64 in the
+reference's operation order (Taichi runs with fast_math off, so nothing is contracted into fused
+multiply-adds). Probabilities are compared in float64 (exact for float32 inputs, so the order is the same).
 """
 
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
@@ -139,7 +139,8 @@ def _lift_backward(grad_out: ti.types.ndarray(ndim=2), rows: ti.types.ndarray(nd
             for j in ti.static(range(k)):
                 voxel = inverse[t * k + j]
                 if 0 <= voxel < grad_out.shape[0]:
-                    ti.atomic_add(grad_probs[(bn * depth_bins + bins[t * k + j]) * hw + pix], ti.cast(dots[j], scalar))
+                    flat = (bn * depth_bins + bins[t * k + j]) * hw + pix
+                    ti.atomic_add(grad_probs[flat], ti.cast(dots[j], scalar))
 
 
 def _scalar(dtype: torch.dtype) -> Any:

@@ -2,12 +2,16 @@
 
 Lift: one fused kernel per (batch, camera, pixel) keeps the K most probable bins (an insertion list in
 registers, one pass over the D bins), unprojects them and writes each candidate's voxel key (-1 outside),
-kept bin and weight; the foundation's unique merges the keys; a row kernel adds weight * feature rows into
-their voxels. Backward: one kernel per pixel gathers its candidates' voxel gradients into the feature row
+kept bin and weight; the foundation's unique merges the keys; a counting sort groups the candidates by
+voxel and one thread per voxel sums weight * feature rows (a gather: no float atomics, each output row
+written once). Backward: one kernel per pixel gathers its candidates' voxel gradients into the feature row
 and the probability gradients. Rows move as 16-byte vectors (see ``warp_common.row_vectors``).
 
 The geometry kernels are compiled without floating-point contraction (``fuse_fp`` off), so they round
-exactly as the reference does, on CPU and CUDA alike.
+exactly as the reference does, on CPU and CUDA alike. On the CPU the per-pixel and per-voxel kernels run
+in concurrent shards (Warp runs one CPU launch on one thread); the sums then follow candidate order, so
+CPU results do not depend on the shard count. On CUDA a voxel sums its candidates in atomic (grouping)
+order: features agree with the reference to rounding, not bit for bit.
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
@@ -325,7 +329,8 @@ def project_kernel(points: wp.array2d(dtype=Any), batch_idx: wp.array(dtype=wp.i
             v0 = (params[r, 4] * x + params[r, 5] * y + params[r, 6] * z + params[r, 7]) / d
             col = wp.floor(params[r, 12] * u0 + params[r, 13] * v0 + params[r, 14])
             line = wp.floor(params[r, 15] * u0 + params[r, 16] * v0 + params[r, 17])
-            if col >= wp.float64(0.0) and col < wp.float64(width) and line >= wp.float64(0.0) and line < wp.float64(height):
+            inside = col >= wp.float64(0.0) and col < wp.float64(width)  # False for NaN / Inf
+            if inside and line >= wp.float64(0.0) and line < wp.float64(height):
                 wp.atomic_min(depth, (r * height + wp.int32(line)) * width + wp.int32(col), wp.float32(d))
 
 
