@@ -7,9 +7,9 @@ Workload of the paper's base camera branch: 6 nuScenes-like cameras (1600x900 im
 cropped to 384x1056), stride-8 features (48x132), D = 118 bins (1-60 m by 0.5 m), C = 128, K = 4, float32,
 default range and voxel size; the depth map projects a 34k-point sweep per sample into the 6 images.
 
-Each backend runs in its own process, ``--rounds`` times in turn (warp, taichi, reference, warp, ...):
-once Taichi's CPU runtime has run in a process, torch's own CPU ops there run several times slower, which
-would make the reference look slow; taking turns spreads the load of other jobs on the machine over all.
+Each backend runs in its own process (no runtime, thread pool or cache of one backend can disturb another's
+timings), ``--rounds`` times in turn (warp, taichi, reference, warp, ...), so that the load of other jobs on
+a shared machine falls on every backend alike. Medians and minima are over all rounds' repeats.
 """
 
 from __future__ import annotations
