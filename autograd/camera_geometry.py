@@ -33,7 +33,7 @@ MISALIGNMENT_LEVELS: dict[str, tuple[float, float]] = {
     "high": (5.0, 0.50),
 }
 
-_MAX_CONDITION = 1e12  # a matrix whose condition number is above this counts as singular
+_MIN_VOLUME = 1e-12  # |det| / (product of the row norms) at or below this counts as singular
 
 
 def pixel_steps(height: int, width: int, stride: int) -> tuple[float, float]:
@@ -94,9 +94,11 @@ def check_cameras(cam2ego: object, intrinsics: object, img_aug_rot: object, img_
         t.detach().double() for t in (cam2ego, intrinsics, img_aug_rot, img_aug_trans))
 
     def singular(m: torch.Tensor) -> torch.Tensor:
-        if m.numel() == 0:
-            return torch.zeros((), dtype=torch.bool, device=device)
-        return ~(torch.linalg.cond(m) < _MAX_CONDITION).any()  # NaN / Inf entries count as singular
+        # scale-free volume of the rows (1 for orthogonal rows, 0 for dependent ones): elementwise, so it
+        # costs no batched SVD on the GPU; NaN / Inf entries count as singular
+        r0, r1, r2 = m.unbind(-2)
+        volume = (r0 * torch.linalg.cross(r1, r2)).sum(-1).abs() / (r0.norm(dim=-1) * r1.norm(dim=-1) * r2.norm(dim=-1))
+        return ~(volume > _MIN_VOLUME).all()
 
     bottom = torch.tensor((0.0, 0.0, 1.0), dtype=torch.float64, device=device)
     flags = torch.stack([

@@ -83,7 +83,7 @@ def keys_of(voxels):
 # -- backends agree with the reference ------------------------------------------------------------------------
 
 CASES = {
-    "one-camera": dict(batch=1, cams=1, k=4, aug=False),
+    "one-camera": dict(batch=2, cams=1, k=4, aug=False),  # per-sample geometry differs
     "two-samples": dict(batch=2, cams=3, k=4, aug=True),
     "k1-ties": dict(batch=2, cams=2, k=1, aug=False, ties=True),
     "ties-unweighted": dict(batch=1, cams=2, k=4, aug=True, ties=True, weight_by_prob=False),
@@ -218,7 +218,7 @@ def test_geometry_recovers_known_voxels(backend, augmented):
 
 # -- LiDAR depth maps and their consistency with the lift ----------------------------------------------------
 
-def test_projection_matches_reference(backend):
+def test_projection_matches_reference(backend, device):
     batch, cams, height, width = 2, 3, 10, 16
     cam2ego, intrinsics = surround_cameras(batch, cams, height, width, seed=1)
     rot, trans = image_augmentation(batch, cams, 0.9, (3.0, 5.0), flip_width=width * STRIDE)
@@ -228,7 +228,8 @@ def test_projection_matches_reference(backend):
     batch_idx = torch.randint(0, batch, (5000,), generator=g)
     size = (height * STRIDE, width * STRIDE)
     want = project_points_to_cameras(points, batch_idx, cam2ego, intrinsics, rot, trans, size, backend="reference")
-    got = project_points_to_cameras(points, batch_idx, cam2ego, intrinsics, rot, trans, size, backend=backend)
+    on_device = [t.to(device) for t in (points, batch_idx, cam2ego, intrinsics, rot, trans)]
+    got = project_points_to_cameras(*on_device, size, backend=backend).cpu()
     assert got.shape == (batch, cams, *size) and got.dtype == torch.float32
     assert int((want > 0).sum()) > 500
     assert torch.equal(got, want)
@@ -337,12 +338,13 @@ def test_pixels_outside_the_range_make_no_voxels(backend):
     assert not noisy.grad[:, :, :, :, ::2].any() and noisy.grad[:, :, :, :, 1::2].all()
 
 
-def test_all_outside_gives_empty_voxels(backend):
+def test_all_outside_gives_empty_voxels(backend, device):
     cam2ego, intrinsics = surround_cameras(2, 1, 3, 4)
     cam2ego[..., 2, 3] = 100.0  # cameras 100 m up: every candidate is above the range
+    cam2ego, intrinsics = cam2ego.to(device), intrinsics.to(device)
     probs, features = random_inputs(2, 1, 40, 5, 3, 4, seed=0)
-    probs.requires_grad_()
-    features.requires_grad_()
+    probs = probs.to(device).requires_grad_()
+    features = features.to(device).requires_grad_()
     out = lift(probs, features, cam2ego, intrinsics, backend=backend)
     assert isinstance(out, ua.SparseVoxels)
     assert out.num_voxels == 0 and out.features.shape == (0, 5) and out.coords.shape == (0, 4)
