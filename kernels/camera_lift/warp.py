@@ -5,7 +5,7 @@ registers, one pass over the D bins), unprojects them and writes each candidate'
 kept bin and weight; the foundation's unique merges the keys; a counting sort groups the candidates by
 voxel and one thread per voxel sums weight * feature rows (a gather: no float atomics, each output row
 written once). Backward: one kernel per pixel gathers its candidates' voxel gradients into the feature row
-and the probability gradients. Rows move as 16-byte vectors (see ``warp_common.row_vectors``).
+and the probability gradients. Rows move as 16-byte (CUDA) or 32-byte (CPU) vectors.
 
 The geometry kernels are compiled without floating-point contraction (``fuse_fp`` off), so they round
 exactly as the reference does, on CPU and CUDA alike. On the CPU the per-pixel and per-voxel kernels run
@@ -238,9 +238,12 @@ def group_by_voxel(inverse: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.
 
 
 def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
-    """A contiguous [R, C] float tensor as a Warp [R, C / w] array of w-vectors (16 bytes where C allows)."""
+    """A contiguous [R, C] float tensor as a Warp [R, C / w] array of w-vectors, and w.
+
+    Vectors of 16 bytes on CUDA (one 128-bit load a lane), 32 on the CPU (AVX registers: the row loops run
+    about twice as fast as with 16), or narrower where C is not a multiple."""
     rows, channels = tensor.shape
-    width = 16 // tensor.element_size()
+    width = (16 if tensor.device.type == "cuda" else 32) // tensor.element_size()
     while channels % width:
         width //= 2
     vector = wp.types.vector(length=width, dtype=wp.float64 if tensor.dtype == torch.float64 else wp.float32)
