@@ -239,19 +239,19 @@ def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
     # ordered; a pair's CSR column is its row in the tile's block, listed per output in offset order.
     num_offsets, n = rulebook.neighbors.shape
     num_tiles = -(-n // tile_rows)
-    table = torch.full((num_offsets, num_tiles * tile_rows), -1, dtype=torch.int64)
+    table = torch.full((num_offsets, num_tiles * tile_rows), -1, dtype=torch.int32)
     table[:, :n] = rulebook.neighbors
     table[num_offsets // 2] = -1  # the centre is done apart
     valid = table >= 0
     by_tile = valid.view(num_offsets, num_tiles, tile_rows)
-    per_piece = by_tile.sum(2).T  # [tiles, K]
-    piece_start = torch.cumsum(per_piece.reshape(-1), 0).view(num_tiles, num_offsets) - per_piece  # global
+    per_piece = by_tile.sum(2, dtype=torch.int32)  # [K, tiles]
+    piece_base = torch.cumsum(per_piece, 0, dtype=torch.int32) - per_piece  # first row of (o, t) in tile t's block
+    position = torch.cumsum(by_tile, 2, dtype=torch.int32).add_(piece_base[:, :, None] - 1)
+    col = position.view(num_offsets, -1).T[valid.T].long()
+    in_tiled = table.view(num_offsets, num_tiles, tile_rows).transpose(0, 1)[by_tile.transpose(0, 1)].long()
+    per_piece = per_piece.T
     tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
     tile_start[1:] = torch.cumsum(per_piece.sum(1), 0)
-    rank = (torch.cumsum(by_tile, 2) - 1).view(num_offsets, -1)  # of each pair within its (tile, offset) piece
-    position = piece_start.T.repeat_interleave(tile_rows, 1) - tile_start[:-1].repeat_interleave(tile_rows) + rank
-    in_tiled = table.view(num_offsets, num_tiles, tile_rows).transpose(0, 1)[by_tile.transpose(0, 1)]
-    col = position.T[valid.T]
     row_start = torch.zeros(n + 1, dtype=torch.int64)
     row_start[1:] = torch.cumsum(valid.sum(0)[:n], 0)
     per_piece, tile_start = per_piece.tolist(), tile_start.tolist()

@@ -4,7 +4,8 @@ gathers / scatter-adds of the blocked gather-GEMM-scatter (GEMMs are torch's: MK
 Neighbour table: insert every voxel's linear key (``warp_common.hash_insert``), record each slot's voxel,
 then one lookup per (voxel, offset) for the K // 2 offsets before the centre only: a hit of voxel i from
 output n through offset o is also the pair (input n, output i) of the mirror offset K - 1 - o, written
-by the same thread (no two threads write one entry when coords are unique).
+by the same thread (no two threads write one entry when coords are unique). On the CPU the lookups are
+split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
 On the CPU Warp runs kernels on one thread, unvectorised across rows: there the row gathers and
 scatter-adds are torch's (multi-threaded, about 3-4x faster measured on 1e5 x 128 rows); on CUDA they are
@@ -13,6 +14,8 @@ the Warp kernels below.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch
@@ -23,6 +26,30 @@ from unilion.kernels.subm_conv import reference
 from unilion.kernels.subm_conv.reference import Int3
 
 wp = wc.wp
+
+_pool: dict[str, Any] = {"executor": None, "workers": 0}
+
+
+def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) -> None:
+    """``run(first, count)`` over contiguous row ranges covering [0, n), one per torch CPU thread, concurrently.
+
+    Warp runs a CPU launch on one thread and releases the GIL meanwhile, so launches from several Python
+    threads run in parallel; ``run`` must write disjoint entries for disjoint ranges, and its kernel's module
+    must be loaded already (launched once), so that no two threads load it.
+    """
+    parts = max(1, min(torch.get_num_threads(), n // min_rows))
+    if parts == 1:
+        run(0, n)
+        return
+    if _pool["workers"] < parts - 1:
+        _pool["executor"] = ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="unilion-warp")
+        _pool["workers"] = parts - 1
+    bounds = [n * p // parts for p in range(parts + 1)]
+    futures = [_pool["executor"].submit(run, bounds[p], bounds[p + 1] - bounds[p]) for p in range(1, parts)]
+    run(bounds[0], bounds[1])
+    for future in futures:
+        future.result()
+
 
 @wp.kernel
 def claim_slots(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32)):
@@ -42,31 +69,36 @@ def count_duplicates(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp
 @wp.kernel
 def lookup_neighbors(coords: wp.array2d(dtype=wp.int32), table: wp.array(dtype=wp.int64),
                      owner: wp.array(dtype=wp.int32), mask: wp.int64, shape_zyx: wp.vec3i, kernel_zyx: wp.vec3i,
-                     dilation_zyx: wp.vec3i, neighbors: wp.array2d(dtype=wp.int32)):
-    """Thread (n, o), o < K // 2: the voxel at coords[n] + displacement(o), written to [o, n] and mirrored."""
-    n, o = wp.tid()
-    ix = o % kernel_zyx[2]
-    iy = (o / kernel_zyx[2]) % kernel_zyx[1]
-    iz = o / (kernel_zyx[2] * kernel_zyx[1])
-    z = coords[n, 1] + (iz - kernel_zyx[0] / 2) * dilation_zyx[0]
-    y = coords[n, 2] + (iy - kernel_zyx[1] / 2) * dilation_zyx[1]
-    x = coords[n, 3] + (ix - kernel_zyx[2] / 2) * dilation_zyx[2]
-    if z >= 0 and z < shape_zyx[0] and y >= 0 and y < shape_zyx[1] and x >= 0 and x < shape_zyx[2]:
-        key = ((wp.int64(coords[n, 0]) * wp.int64(shape_zyx[0]) + wp.int64(z)) * wp.int64(shape_zyx[1])
-               + wp.int64(y)) * wp.int64(shape_zyx[2]) + wp.int64(x)
-        probe = wc.hash_slot(key, mask)
-        searching = int(1)
-        while searching == 1:
-            found = table[probe]
-            if found == key:
-                i = owner[probe]
-                neighbors[o, n] = i
-                neighbors[neighbors.shape[0] - 1 - o, i] = n
-                searching = 0
-            elif found == wc.EMPTY:
-                searching = 0
-            else:
-                probe = (probe + wp.int64(1)) & mask
+                     dilation_zyx: wp.vec3i, first: int, per_thread: int, neighbors: wp.array2d(dtype=wp.int32)):
+    """Thread (t, g), voxel n = first + t: offsets o in [g * per_thread, (g + 1) * per_thread) before the centre;
+    the voxel at coords[n] + displacement(o), if any, is written to [o, n] and, mirrored, to [K - 1 - o, it]."""
+    t, g = wp.tid()
+    n = first + t
+    num_offsets = neighbors.shape[0]
+    b = wp.int64(coords[n, 0])
+    for o in range(g * per_thread, wp.min((g + 1) * per_thread, num_offsets / 2)):
+        ix = o % kernel_zyx[2]
+        iy = (o / kernel_zyx[2]) % kernel_zyx[1]
+        iz = o / (kernel_zyx[2] * kernel_zyx[1])
+        z = coords[n, 1] + (iz - kernel_zyx[0] / 2) * dilation_zyx[0]
+        y = coords[n, 2] + (iy - kernel_zyx[1] / 2) * dilation_zyx[1]
+        x = coords[n, 3] + (ix - kernel_zyx[2] / 2) * dilation_zyx[2]
+        if z >= 0 and z < shape_zyx[0] and y >= 0 and y < shape_zyx[1] and x >= 0 and x < shape_zyx[2]:
+            key = ((b * wp.int64(shape_zyx[0]) + wp.int64(z)) * wp.int64(shape_zyx[1]) + wp.int64(y)) \
+                * wp.int64(shape_zyx[2]) + wp.int64(x)
+            probe = wc.hash_slot(key, mask)
+            searching = int(1)
+            while searching == 1:
+                found = table[probe]
+                if found == key:
+                    i = owner[probe]
+                    neighbors[o, n] = i
+                    neighbors[num_offsets - 1 - o, i] = n
+                    searching = 0
+                elif found == wc.EMPTY:
+                    searching = 0
+                else:
+                    probe = (probe + wp.int64(1)) & mask
 
 
 @wp.kernel
@@ -99,9 +131,21 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
     wc.launch(count_duplicates, n, [wc.arr(slot_of), wc.arr(owner), wc.arr(duplicates)], coords)
     wc.launch(identity_row, n, [num_offsets // 2, wc.arr(table_out)], coords)
     if num_offsets > 1:
-        wc.launch(lookup_neighbors, (n, num_offsets // 2),
-                  [wc.arr(coords), wc.arr(table), wc.arr(owner), capacity - 1, wp.vec3i(*spatial_shape),
-                   wp.vec3i(*kernel_size), wp.vec3i(*dilation), wc.arr(table_out)], coords)
+        # CUDA: a thread per (voxel, offset). CPU: all offsets of a voxel per thread (~25% faster), and the
+        # voxels split over a few concurrent launches (no two threads write one entry).
+        half = num_offsets // 2
+        per_thread = 1 if device.type == "cuda" else half
+        args = [wc.arr(coords), wc.arr(table), wc.arr(owner), capacity - 1, wp.vec3i(*spatial_shape),
+                wp.vec3i(*kernel_size), wp.vec3i(*dilation)]
+
+        def lookup(first: int, count: int) -> None:
+            wc.launch(lookup_neighbors, (count, -(-half // per_thread)),
+                      args + [first, per_thread, wc.arr(table_out)], coords)
+
+        if device.type == "cuda":
+            lookup(0, n)
+        else:
+            cpu_parallel(lookup, n)  # this module is loaded: claim_slots ran
     return table_out, int(duplicates.item())
 
 
