@@ -118,8 +118,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5, help="timed repeats per round")
     parser.add_argument("--rounds", type=int, default=2, help="processes per backend, taking turns")
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads (also the Warp CPU shards; Taichi's CPU backend uses every core)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.worker:  # one backend, one batch size: print the measurement as JSON
         print(json.dumps(measure(args.backends[0], args.batch[0], args)))
         return
@@ -129,7 +133,7 @@ def main() -> None:
           f"C={args.channels} K={args.k} float32; torch threads={torch.get_num_threads()}; "
           f"{args.rounds} rounds x {args.repeat} repeats")
     print(f"{'backend':<10} {'batch':>5} {'voxels':>8} " + " ".join(f"{p + ' ms (median / min)':>26}" for p in PHASES))
-    passthrough = ["--device", args.device, "--channels", str(args.channels), "--bins", str(args.bins),
+    passthrough = ["--threads", str(torch.get_num_threads()), "--device", args.device, "--channels", str(args.channels), "--bins", str(args.bins),
                    "--k", str(args.k), "--repeat", str(args.repeat), "--warmup", str(args.warmup)]
     for batch in args.batch:
         results: dict[str, dict] = {b: {"voxels": 0, "times": [[], [], []]} for b in args.backends}
