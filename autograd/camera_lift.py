@@ -15,7 +15,7 @@ from unilion.autograd import camera_geometry as geometry
 from unilion.autograd import checks
 from unilion.autograd.camera_geometry import MISALIGNMENT_LEVELS, perturb_extrinsics
 from unilion.autograd.sparse_voxels import SparseVoxels
-from unilion.autograd.voxelize import grid_shape
+from unilion.autograd.voxelize import check_grid
 from unilion.kernels import current_backend, kernel
 from unilion.kernels.camera_lift.reference import LiftGrid
 
@@ -57,18 +57,6 @@ class CameraLiftFn(torch.autograd.Function):
         return grad_probs, grad_features, None, None, None
 
 
-def _check_range(point_range: object, voxel_size: object) -> tuple[tuple[float, ...], tuple[float, ...],
-                                                                    tuple[int, int, int]]:
-    point_range = checks.float_tuple("point_range", point_range, 6)
-    voxel_size = checks.float_tuple("voxel_size", voxel_size, 3, positive=True)
-    if any(hi <= lo for lo, hi in zip(point_range[:3], point_range[3:])):
-        raise ValueError(f"point_range: expected (x0, y0, z0, x1, y1, z1) with x1 > x0 etc., got {point_range}")
-    shape = grid_shape(point_range, voxel_size)
-    if min(shape) < 1:
-        raise ValueError(f"voxel_size: larger than the range, grid would be {shape}")
-    return point_range, voxel_size, shape
-
-
 def camera_lift(depth_probs: torch.Tensor, features: torch.Tensor, cam2ego: torch.Tensor,
                 intrinsics: torch.Tensor, img_aug_rot: torch.Tensor | None, img_aug_trans: torch.Tensor | None,
                 bev_aug: torch.Tensor | None, depth_bins: Sequence[float] = (1.0, 60.0, 0.5),
@@ -104,7 +92,7 @@ def camera_lift(depth_probs: torch.Tensor, features: torch.Tensor, cam2ego: torc
         raise ValueError(f"depth_probs: expected {expected_bins} depth bins for depth_bins {depth_bins}, "
                          f"got {num_bins}")
     checks.positive_int("feature_stride", feature_stride)
-    point_range, voxel_size, shape = _check_range(point_range, voxel_size)
+    point_range, voxel_size, shape = check_grid(point_range, voxel_size)
     checks.positive_int("k", k)
     if k > num_bins:
         raise ValueError(f"k: expected at most the {num_bins} depth bins, got {k}")

@@ -29,6 +29,19 @@ def grid_shape(point_range: tuple[float, ...], voxel_size: tuple[float, ...]) ->
     return (round((z1 - z0) / vz), round((y1 - y0) / vy), round((x1 - x0) / vx))
 
 
+def check_grid(point_range: object, voxel_size: object
+               ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[int, int, int]]:
+    """Validated (point_range, voxel_size) and the grid (Z, Y, X) they make."""
+    point_range = checks.float_tuple("point_range", point_range, 6)
+    voxel_size = checks.float_tuple("voxel_size", voxel_size, 3, positive=True)
+    if any(hi <= lo for lo, hi in zip(point_range[:3], point_range[3:])):
+        raise ValueError(f"point_range: expected (x0, y0, z0, x1, y1, z1) with x1 > x0 etc., got {point_range}")
+    shape = grid_shape(point_range, voxel_size)
+    if min(shape) < 1:
+        raise ValueError(f"voxel_size: larger than the range, grid would be {shape}")
+    return point_range, voxel_size, shape
+
+
 def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, point_range: Sequence[float],
              voxel_size: Sequence[float], *, backend: str | None = None) -> Voxelization:
     """Voxelize a batch of points.
@@ -42,13 +55,7 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, point_range: Sequenc
         raise ValueError(f"points: expected at least 3 columns (x, y, z), got shape {tuple(points.shape)}")
     checks.tensor("batch_idx", batch_idx, ndim=1, dtypes=checks.INDEX_DTYPES, shape=(points.shape[0],))
     checks.same_device([("points", points), ("batch_idx", batch_idx)])
-    point_range = checks.float_tuple("point_range", point_range, 6)
-    voxel_size = checks.float_tuple("voxel_size", voxel_size, 3, positive=True)
-    if any(hi <= lo for lo, hi in zip(point_range[:3], point_range[3:])):
-        raise ValueError(f"point_range: expected (x0, y0, z0, x1, y1, z1) with x1 > x0 etc., got {point_range}")
-    shape = grid_shape(point_range, voxel_size)
-    if min(shape) < 1:
-        raise ValueError(f"voxel_size: larger than the range, grid would be {shape}")
+    point_range, voxel_size, shape = check_grid(point_range, voxel_size)
     if points.shape[0] and int(batch_idx.min()) < 0:
         raise ValueError("batch_idx: entries must be >= 0")
     coords, point2voxel, counts = kernel("voxelize", "voxelize", current_backend(backend))(
