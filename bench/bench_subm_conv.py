@@ -2,7 +2,7 @@
 
     python bench/bench_subm_conv.py [--device cpu|cuda] [--repeats 9] [--backends warp taichi reference]
                                     [--dtype float32|float16|bfloat16] [--no-spconv] [--no-idle-wait]
-                                    [--plain-torch]
+                                    [--plain-torch] [--keep 0.35]
 
 Prints median and min milliseconds of: the kernel-map build, the forward with the map cached, the forward
 including the map build, and forward+backward (features and weight requiring grad, map cached), per backend,
@@ -12,7 +12,8 @@ all candidates are interleaved, so background load hits them alike; on the CPU e
 
 Workload: two samples of a street scene (ground plane, building walls, parked cars, poles) ray-cast by a
 spinning 32-beam sensor over several sweeps of a moving ego car, voxelized at 0.3 x 0.3 x 0.25 m on the
-360 x 360 x 32 grid: ground rings, occlusion shadows and wall scan lines, about 10 neighbours per voxel.
+360 x 360 x 32 grid: ground rings, occlusion shadows and wall scan lines, 10.4 pairs per voxel (centre
+included). ``--keep 0.35`` thins more such samples to 1e5 voxels with ~4.3 pairs per voxel.
 
 Importing this module (not running it) also registers the op with ``unilion.bench.harness``.
 """
@@ -103,6 +104,18 @@ def lidar_coords(num_voxels: int = 100_000, batch_size: int = 2, seed: int = 0) 
     x, rest = key % x_size, key // x_size
     y, rest = rest % y_size, rest // y_size
     return torch.stack([rest // z_size, rest % z_size, y, x], 1).to(torch.int32)
+
+
+def workload(num_voxels: int = 100_000, keep: float = 1.0, seed: int = 0) -> tuple[torch.Tensor, int]:
+    """(coords [num_voxels, 4], batch size): ``lidar_coords`` over 2 samples, or with ``keep`` < 1 the
+    voxels of ceil(2 / keep) such samples thinned to a random ``keep`` fraction (sparser returns: fewer
+    neighbours per voxel, about 1 + 9.4 * keep pairs per voxel)."""
+    if keep >= 1.0:
+        return lidar_coords(num_voxels, 2, seed), 2
+    samples = math.ceil(2 / keep)
+    dense = lidar_coords(round(num_voxels / keep), samples, seed)
+    gen = torch.Generator().manual_seed(seed + 17)
+    return dense[torch.randperm(dense.shape[0], generator=gen)[:num_voxels].sort().values], samples
 
 
 # Timing -------------------------------------------------------------------------------------------------------
@@ -204,7 +217,8 @@ def _plain_torch(features: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) 
     return {"plain torch fwd": forward_only, "plain torch fwd+bwd": forward_backward}
 
 
-def _spconv(features: torch.Tensor, coords: torch.Tensor, weight: torch.Tensor) -> dict[str, Callable[[], Any]]:
+def _spconv(features: torch.Tensor, coords: torch.Tensor, batch_size: int, weight: torch.Tensor
+            ) -> dict[str, Callable[[], Any]]:
     try:
         import spconv.pytorch as spconv
     except ImportError:
@@ -219,10 +233,10 @@ def _spconv(features: torch.Tensor, coords: torch.Tensor, weight: torch.Tensor) 
 
     def with_map() -> torch.Tensor:
         with torch.no_grad():
-            return layer(spconv.SparseConvTensor(features, indices, list(SPATIAL_SHAPE), 2)).features
+            return layer(spconv.SparseConvTensor(features, indices, list(SPATIAL_SHAPE), batch_size)).features
 
     with torch.no_grad():
-        carrier = layer(spconv.SparseConvTensor(features, indices, list(SPATIAL_SHAPE), 2))  # holds the map
+        carrier = layer(spconv.SparseConvTensor(features, indices, list(SPATIAL_SHAPE), batch_size))  # has the map
 
     def cached() -> torch.Tensor:
         with torch.no_grad():
@@ -247,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backends", nargs="+", default=["warp", "taichi", "reference"])
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
     parser.add_argument("--voxels", type=int, default=100_000)
+    parser.add_argument("--keep", type=float, default=1.0,
+                        help="thin the voxels of more samples to this fraction (e.g. 0.35: ~4.3 pairs per voxel)")
     parser.add_argument("--no-spconv", action="store_true")
     parser.add_argument("--no-idle-wait", action="store_true")
     parser.add_argument("--plain-torch", action="store_true",
@@ -254,14 +270,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     device, dtype = torch.device(args.device), getattr(torch, args.dtype)
 
-    coords = lidar_coords(args.voxels).to(device)
+    coords, batch_size = workload(args.voxels, args.keep)
+    coords = coords.to(device)
     gen = torch.Generator().manual_seed(1)
     features = torch.randn(coords.shape[0], CHANNELS, generator=gen).to(device, dtype)
     weight = (torch.randn(3, 3, 3, CHANNELS, CHANNELS, generator=gen) / math.sqrt(27 * CHANNELS)).to(device, dtype)
     kmap = build_kernel_map(coords, SPATIAL_SHAPE, 3, backend="reference")
     pairs = sum(kmap.pair_counts())
     gflop = 2 * pairs * CHANNELS * CHANNELS / 1e9
-    print(f"N={coords.shape[0]:,} voxels, grid {SPATIAL_SHAPE[::-1]} (X, Y, Z), C={CHANNELS}->{CHANNELS}, k=3, "
+    print(f"N={coords.shape[0]:,} voxels in {batch_size} samples, grid {SPATIAL_SHAPE[::-1]} (X, Y, Z), "
+          f"C={CHANNELS}->{CHANNELS}, k=3, "
           f"{args.dtype} on {device}; {pairs:,} pairs ({pairs / coords.shape[0]:.2f} per voxel), "
           f"forward {gflop:.1f} GFLOP; torch threads {torch.get_num_threads()}")
 
@@ -271,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.plain_torch:
         calls.update(_plain_torch(features, weight, kmap))
     if not args.no_spconv:
-        calls.update(_spconv(features, coords, weight))
+        calls.update(_spconv(features, coords, batch_size, weight))
     samples = time_interleaved(calls, device, args.repeats, not args.no_idle_wait)
 
     print(f"\n{'':24s}{'median ms':>12s}{'min ms':>10s}")

@@ -22,6 +22,7 @@ Weights are [K, C_in, C_out] here (``weight[kz, ky, kx, C_in, C_out]`` flattened
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable
 from typing import NamedTuple
@@ -36,8 +37,7 @@ RowGather = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
 # scatter_add(dst [M, C], index int64 [m], src [m, C]): dst[index[i]] += src[i] (index entries distinct)
 RowScatterAdd = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
 _HALF = (torch.float16, torch.bfloat16)
-CPU_TILE_ELEMENTS = 1 << 18  # output rows x channels per CPU tile
-CPU_BLOCK_ELEMENTS = 1 << 21  # rows x channels per block buffer of the CPU weight gradient (8 MB of float32)
+CPU_BLOCK_BYTES = 1 << 23  # per block buffer on the CPU (8 MB)
 
 
 class Rulebook(NamedTuple):
@@ -235,25 +235,32 @@ def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
     cached = rulebook.cache.get(("tiles", tile_rows))
     if cached is not None:
         return cached
-    # From the neighbour table, without sorting: pairs of tile t are those of its columns, (tile, offset, output)
-    # ordered; a pair's CSR column is its row in the tile's block, listed per output in offset order.
+    # Without sorting: every pair (offset-major, as the rulebook lists them) gets its row in its tile's block
+    # (tile-major, offset-major: a prefix count along its offset's row of the table) and its CSR slot (its
+    # output's first slot plus the number of earlier offsets that output has); two scatters place them.
     num_offsets, n = rulebook.neighbors.shape
     num_tiles = -(-n // tile_rows)
-    table = torch.full((num_offsets, num_tiles * tile_rows), -1, dtype=torch.int32)
-    table[:, :n] = rulebook.neighbors
-    table[num_offsets // 2] = -1  # the centre is done apart
-    valid = table >= 0
+    padded = num_tiles * tile_rows
+    valid = torch.zeros((num_offsets, padded), dtype=torch.bool)
+    valid[:, :n] = rulebook.neighbors >= 0
+    valid[num_offsets // 2] = False  # the centre is done apart
+    counts = torch.tensor([rulebook.starts[o + 1] - rulebook.starts[o] for o in range(num_offsets)])
+    entry = torch.repeat_interleave(torch.arange(num_offsets) * padded, counts) + rulebook.out_index  # into valid
     by_tile = valid.view(num_offsets, num_tiles, tile_rows)
     per_piece = by_tile.sum(2, dtype=torch.int32)  # [K, tiles]
     piece_base = torch.cumsum(per_piece, 0, dtype=torch.int32) - per_piece  # first row of (o, t) in tile t's block
-    position = torch.cumsum(by_tile, 2, dtype=torch.int32).add_(piece_base[:, :, None] - 1)
-    col = position.view(num_offsets, -1).T[valid.T].long()
-    in_tiled = table.view(num_offsets, num_tiles, tile_rows).transpose(0, 1)[by_tile.transpose(0, 1)].long()
+    in_piece = torch.cumsum(by_tile, 2, dtype=torch.int32).add_(piece_base[:, :, None] - 1)
+    row_in_block = in_piece.view(-1).index_select(0, entry).long()
     per_piece = per_piece.T
     tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
     tile_start[1:] = torch.cumsum(per_piece.sum(1), 0)
+    in_tiled = torch.empty_like(rulebook.in_index)
+    in_tiled.scatter_(0, tile_start[rulebook.out_index // tile_rows] + row_in_block, rulebook.in_index)
     row_start = torch.zeros(n + 1, dtype=torch.int64)
-    row_start[1:] = torch.cumsum(valid.sum(0)[:n], 0)
+    row_start[1:] = torch.cumsum(valid.sum(0, dtype=torch.int64)[:n], 0)
+    earlier = torch.cumsum(valid, 0, dtype=torch.int32).view(-1).index_select(0, entry).long() - 1
+    col = torch.empty_like(rulebook.in_index)
+    col.scatter_(0, row_start[rulebook.out_index] + earlier, row_in_block)
     per_piece, tile_start = per_piece.tolist(), tile_start.tolist()
     tiles = []
     for t in range(num_tiles):
@@ -270,9 +277,13 @@ def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
     return plan
 
 
-def tile_rows_for(channels: int) -> int:
-    """Output rows per CPU tile: 2^18 elements of the widest row (2048 rows at 128 channels)."""
-    return max(64, CPU_TILE_ELEMENTS // max(channels, 1))
+def tile_rows_for(rulebook: Rulebook, channels: int, dtype: torch.dtype) -> int:
+    """Output rows per CPU tile: a power of two near the rows whose pairs fill an 8 MB block (2048 rows for
+    128 float32 channels at ~9 pairs per voxel); half types get twice the rows, as their (AMX) GEMMs need."""
+    num_voxels = max(rulebook.neighbors.shape[1], 1)
+    pairs_per_voxel = max(rulebook.starts[-1] / num_voxels, 1.0)
+    rows = CPU_BLOCK_BYTES / (max(channels, 1) * dtype.itemsize * pairs_per_voxel)
+    return 1 << max(6, round(math.log2(max(rows, 1.0))))
 
 
 def tiled_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
@@ -339,7 +350,8 @@ def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, RowSca
     def fast_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook
                      ) -> torch.Tensor:
         if features.device.type == "cpu":
-            return tiled_forward(features, weight, bias, rulebook, tile_rows_for(max(weight.shape[1:])))
+            rows = tile_rows_for(rulebook, max(weight.shape[1:]), features.dtype)
+            return tiled_forward(features, weight, bias, rulebook, rows)
         return offset_blocks_forward(features, weight, bias, rulebook, *rows_of(features))
 
     def fast_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
@@ -347,7 +359,8 @@ def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, RowSca
         grad_x = fast_forward(grad_out, transposed_weight(weight), None, rulebook) if need_features else None
         grad_w = None
         if need_weight:
-            block = CPU_BLOCK_ELEMENTS // max(weight.shape[1:]) if features.device.type == "cpu" else 1 << 62
+            cpu_block = CPU_BLOCK_BYTES // (max(weight.shape[1:]) * features.dtype.itemsize)
+            block = cpu_block if features.device.type == "cpu" else 1 << 62
             grad_w = weight_grad(grad_out, features, rulebook, rows_of(features)[0], block)
         return grad_x, grad_w
 

@@ -32,7 +32,8 @@ def _linear_keys(coords: ti.types.ndarray(dtype=ti.i32, ndim=2), keys: ti.types.
 
 
 @ti.kernel
-def _count_repeats(sorted_keys: ti.types.ndarray(dtype=ti.i64, ndim=1), repeats: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+def _count_repeats(sorted_keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+                   repeats: ti.types.ndarray(dtype=ti.i64, ndim=1)):
     # Keys equal to their predecessor; the atomic only runs for repeats (an error case).
     for i in range(1, sorted_keys.shape[0]):
         if sorted_keys[i] == sorted_keys[i - 1]:
