@@ -118,7 +118,7 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
 # Kernel-map cache: coords tensor -> {(indice_key, kernel_size, dilation, spatial_shape): KernelMap}. Entries
 # live as long as the coords tensor (weakref) and are dropped if it is modified in place (its version moves).
 _cache: dict[int, tuple[weakref.ref, int, dict[tuple, KernelMap]]] = {}
-_cache_lock = threading.Lock()
+_cache_lock = threading.RLock()  # re-entrant: a weakref callback may run while it is held
 
 
 def _version(t: torch.Tensor) -> int:

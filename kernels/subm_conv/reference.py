@@ -1,5 +1,5 @@
-"""Submanifold sparse 3D convolution in plain PyTorch, and the blocked gather-GEMM-scatter driver the Warp
-and Taichi backends run with their own row kernels.
+"""Submanifold sparse 3D convolution in plain PyTorch, and the fast drivers (a tiled CPU one, a per-offset
+one for CUDA) that the Warp and Taichi backends run with their own row kernels.
 
 Kernel offsets. A kernel of size (kz, ky, kx) (each odd) and dilation (sz, sy, sx) has K = kz * ky * kx
 offsets, o = (iz * ky + iy) * kx + ix; offset o reads the input voxel at (b, z + (iz - kz // 2) * sz,

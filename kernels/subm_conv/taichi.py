@@ -1,12 +1,14 @@
 """Taichi submanifold convolution: the neighbour table by sorting and binary search (Taichi has no
-compare-and-swap for a hash table), and the row gathers / scatter-adds of the blocked gather-GEMM-scatter
-on CUDA (GEMMs are torch's).
+compare-and-swap for a hash table), and the row gathers / scatter-adds of the per-offset
+gather-GEMM-scatter on CUDA (GEMMs are torch's).
 
 Neighbour table: the voxel keys are radix-sorted with their positions; one binary search per (voxel, offset)
 for the K // 2 offsets before the centre, each hit also written as the mirror offset's pair (as the Warp
-backend does). On the CPU the row gathers and scatter-adds are torch's (multi-threaded and vectorised:
-several times faster than these kernels measured on 1e5 x 128 rows); on CUDA they are the kernels below
-(float32 / float64; half types go through torch's).
+backend does).
+
+Convolution: ``reference.driver_functions``. On CUDA these kernels move the rows (float32 / float64; half
+types go through torch's); on the CPU the tiled driver runs on torch's row copies, several times faster
+than these kernels there (measured on 1e5 x 128 rows).
 """
 
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.

@@ -1,5 +1,5 @@
 """Warp submanifold convolution: the neighbour table from a CAS hash set over the voxel keys, and the row
-gathers / scatter-adds of the blocked gather-GEMM-scatter (GEMMs are torch's: MKL or cuBLAS).
+gathers / scatter-adds of the per-offset gather-GEMM-scatter on CUDA (GEMMs are torch's: cuBLAS / MKL).
 
 Neighbour table: insert every voxel's linear key (``warp_common.hash_insert``), record each slot's voxel,
 then one lookup per (voxel, offset) for the K // 2 offsets before the centre only: a hit of voxel i from
@@ -7,9 +7,10 @@ output n through offset o is also the pair (input n, output i) of the mirror off
 by the same thread (no two threads write one entry when coords are unique). On the CPU the lookups are
 split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
-On the CPU Warp runs kernels on one thread, unvectorised across rows: there the row gathers and
-scatter-adds are torch's (multi-threaded, about 3-4x faster measured on 1e5 x 128 rows); on CUDA they are
-the Warp kernels below.
+Convolution: ``reference.driver_functions``. On CUDA, per offset, these Warp kernels gather the input rows
+and scatter-add the GEMM's rows (no atomics: an offset's outputs are distinct). On the CPU, where Warp runs
+kernels on one thread, unvectorised across rows (3-4x slower than torch's row copies measured on 1e5 x 128
+rows), the tiled CPU driver runs on torch's gathers, GEMMs and sparse sums.
 """
 
 from __future__ import annotations
