@@ -62,13 +62,13 @@ def test_reference_matches_dense_conv3d(kernel_size, dilation):
 def test_backends_match_reference(backend, device, kernel_size, dilation, num):
     coords, x, w, b = make_case(num, kernel_size=kernel_size, seed=num, dtype=torch.float32, device=device)
     kmap = sc.build_kernel_map(coords, SHAPE, kernel_size, dilation, backend=backend)
-    want_map = sc.build_kernel_map(coords.cpu(), SHAPE, kernel_size, dilation, backend="reference")
-    for got, want in zip(kmap.rulebook[:3], want_map.rulebook[:3]):
-        assert torch.equal(got.cpu(), want)
-    assert kmap.rulebook.starts == want_map.rulebook.starts
+    ref_map = sc.build_kernel_map(coords, SHAPE, kernel_size, dilation, backend="reference")
+    for got, want in zip(kmap.rulebook[:3], ref_map.rulebook[:3]):
+        assert torch.equal(got.cpu(), want.cpu())
+    assert kmap.rulebook.starts == ref_map.rulebook.starts
     grad = torch.randn(x.shape[0], w.shape[-1], device=device)
     results = []
-    for name, m in ((backend, kmap), ("reference", sc.build_kernel_map(coords, SHAPE, kernel_size, dilation))):
+    for name, m in ((backend, kmap), ("reference", ref_map)):
         xx, ww, bb = (t.clone().requires_grad_() for t in (x, w, b))
         out = sc.subm_conv3d(xx, m, ww, bb, backend=name)
         out.backward(grad)

@@ -145,10 +145,12 @@ def _upcast(t: torch.Tensor) -> torch.Tensor:
 #
 # - ``offset_blocks_forward`` (CUDA): per offset, gather -> GEMM -> scatter-add with the backend's row kernels.
 # - ``tiled_forward`` (CPU): per tile of output rows, one gather of every offset's input rows, one GEMM per
-#   offset, and the sum over offsets as one sparse (CSR) x dense product into the tile. This CPU's memory
-#   bandwidth (~15 GB/s) rivals its GEMM time, and scatter-adding offset by offset re-reads and re-writes
-#   every output row once per offset; the tile keeps the outputs and the block buffers in cache and writes
-#   each output once (measured ~1.4x faster than per-offset blocks on 1e5 x 128 voxels).
+#   offset, and the sum over offsets as one sparse (CSR) x dense product into the tile. Scatter-adding offset
+#   by offset re-reads and re-writes every output row once per offset from memory (~15 GB/s on the 2-core
+#   development machine); the tile keeps its outputs and block buffers in cache and writes each output once.
+#   Measured on 1e5 x 128 voxels: 5-8% faster than per-offset blocks on an idle machine, up to 1.5x while
+#   other jobs load the memory bus; its schedule (``tile_plan``, ~30-60 ms) is built once per kernel map.
+# - ``weight_grad``: per offset, blocks of gathered input and output-gradient rows, one GEMM each.
 
 
 def torch_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
@@ -247,20 +249,22 @@ def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
     counts = torch.tensor([rulebook.starts[o + 1] - rulebook.starts[o] for o in range(num_offsets)])
     entry = torch.repeat_interleave(torch.arange(num_offsets) * padded, counts) + rulebook.out_index  # into valid
     by_tile = valid.view(num_offsets, num_tiles, tile_rows)
-    per_piece = by_tile.sum(2, dtype=torch.int32)  # [K, tiles]
-    piece_base = torch.cumsum(per_piece, 0, dtype=torch.int32) - per_piece  # first row of (o, t) in tile t's block
-    in_piece = torch.cumsum(by_tile, 2, dtype=torch.int32).add_(piece_base[:, :, None] - 1)
-    row_in_block = in_piece.view(-1).index_select(0, entry).long()
+    per_piece = by_tile.sum(2)  # [K, tiles]
+    piece_base = torch.cumsum(per_piece, 0) - per_piece  # first row of piece (o, t) in tile t's block
+    tile_of = torch.div(rulebook.out_index, tile_rows, rounding_mode="floor")
+    offset_of = torch.div(entry, padded, rounding_mode="floor")
+    row_in_block = (torch.cumsum(by_tile, 2, dtype=torch.int32).view(-1).index_select(0, entry)
+                    + piece_base.view(-1).index_select(0, offset_of * num_tiles + tile_of) - 1)
     per_piece = per_piece.T
     tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
     tile_start[1:] = torch.cumsum(per_piece.sum(1), 0)
     in_tiled = torch.empty_like(rulebook.in_index)
-    in_tiled.scatter_(0, tile_start[rulebook.out_index // tile_rows] + row_in_block, rulebook.in_index)
+    in_tiled.scatter_(0, tile_start.index_select(0, tile_of) + row_in_block, rulebook.in_index)
     row_start = torch.zeros(n + 1, dtype=torch.int64)
     row_start[1:] = torch.cumsum(valid.sum(0, dtype=torch.int64)[:n], 0)
     earlier = torch.cumsum(valid, 0, dtype=torch.int32).view(-1).index_select(0, entry).long() - 1
     col = torch.empty_like(rulebook.in_index)
-    col.scatter_(0, row_start[rulebook.out_index] + earlier, row_in_block)
+    col.scatter_(0, row_start.index_select(0, rulebook.out_index) + earlier, row_in_block)
     per_piece, tile_start = per_piece.tolist(), tile_start.tolist()
     tiles = []
     for t in range(num_tiles):
