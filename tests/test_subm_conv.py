@@ -102,7 +102,8 @@ def test_half_dtypes(backend, device, dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 def test_drivers_with_every_row_kernel(dtype):
-    """The fast drivers on the CPU, with small tiles and blocks, and the CUDA row kernels (Warp, Taichi) too."""
+    """The fast drivers on the CPU, with small tiles and blocks, and the CUDA driver with every backend's row
+    kernels (Warp's and Taichi's run on the CPU too)."""
     from unilion.kernels.subm_conv import taichi as taichi_backend
     from unilion.kernels.subm_conv import warp as warp_backend
 
@@ -122,16 +123,18 @@ def test_drivers_with_every_row_kernel(dtype):
     for tile in (16, 100, 4096):
         close(reference.tiled_forward(xd, fd, bd, kmap.rulebook, tile), want)
         close(reference.tiled_forward(gd, reference.transposed_weight(fd), None, kmap.rulebook, tile), want_x)
-    rows = [(reference.torch_gather, reference.torch_scatter_add),
-            (warp_backend.warp_gather, warp_backend.warp_scatter_add)]
+    rows = [(reference.torch_gather, reference.torch_sum_pairs),
+            (warp_backend.warp_gather, warp_backend.warp_sum_pairs)]
     if dtype == torch.float32:  # Taichi's row kernels take float32 / float64 only
-        rows.append((taichi_backend.taichi_gather, taichi_backend.taichi_scatter_add))
-    for gather, scatter_add in rows:
-        for block in (7, 1 << 20):
-            close(reference.offset_blocks_forward(xd, fd, bd, kmap.rulebook, gather, scatter_add, block), want)
-            close(reference.offset_blocks_forward(gd, reference.transposed_weight(fd), None, kmap.rulebook, gather,
-                                                  scatter_add, block), want_x)
-            close(reference.weight_grad(gd, xd, kmap.rulebook, gather, block), want_w)
+        rows.append((taichi_backend.taichi_gather, taichi_backend.taichi_sum_pairs))
+    for gather, sum_pairs in rows:
+        close(reference.gathered_forward(xd, fd, bd, kmap.rulebook, gather, sum_pairs), want)
+        got_x, got_w = reference.gathered_backward(gd, xd, fd, kmap.rulebook, True, True, gather, sum_pairs)
+        close(got_x, want_x)
+        close(got_w, want_w)
+        assert reference.gathered_backward(gd, xd, fd, kmap.rulebook, False, True, gather, sum_pairs)[0] is None
+    for block in (7, 1 << 20):
+        close(reference.weight_grad(gd, xd, kmap.rulebook, reference.torch_gather, block), want_w)
 
 
 # spconv (optional, CPU build) ---------------------------------------------------------------------------------

@@ -34,8 +34,9 @@ from unilion.kernels.keys import linear_keys
 Int3 = tuple[int, int, int]
 # gather(src [M, C], index int64 [m], out [m, C]): out[i] = src[index[i]]
 RowGather = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
-# scatter_add(dst [M, C], index int64 [m], src [m, C]): dst[index[i]] += src[i] (index entries distinct)
-RowScatterAdd = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]
+# sum_pairs(out [N, C], product [P, C], rulebook): out[n] += the product rows of output n's pairs (one per
+# offset, in offset order), product holding one row per pair of the rulebook's pair list
+PairSum = Callable[[torch.Tensor, torch.Tensor, "Rulebook"], None]
 _HALF = (torch.float16, torch.bfloat16)
 CPU_BLOCK_BYTES = 1 << 23  # per block buffer on the CPU (8 MB)
 
@@ -143,22 +144,43 @@ def _upcast(t: torch.Tensor) -> torch.Tensor:
 # (``transposed_weight``: offset o of the transposed problem is the mirror of o, its weight transposed), so it
 # reuses the forward drivers and their rulebook as it is.
 #
-# - ``offset_blocks_forward`` (CUDA): per offset, gather -> GEMM -> scatter-add with the backend's row kernels.
+# - ``gathered_forward`` / ``gathered_backward`` (CUDA): one gather of every pair's input row, one GEMM per
+#   offset, and one deterministic sum of each output's pair rows (``pair_rows``): ~30 launches a pass instead
+#   of ~80 for gather / GEMM / scatter per offset (launches cost ~10 us of host time each), and every output
+#   row written once. Needs buffers of (pairs x channels) elements: 2 for the forward, 3 for the backward.
 # - ``tiled_forward`` (CPU): per tile of output rows, one gather of every offset's input rows, one GEMM per
 #   offset, and the sum over offsets as one sparse (CSR) x dense product into the tile. Scatter-adding offset
 #   by offset re-reads and re-writes every output row once per offset from memory (~15 GB/s on the 2-core
 #   development machine); the tile keeps its outputs and block buffers in cache and writes each output once.
 #   Measured on 1e5 x 128 voxels: 5-8% faster than per-offset blocks on an idle machine, up to 1.5x while
 #   other jobs load the memory bus; its schedule (``tile_plan``, ~30-60 ms) is built once per kernel map.
-# - ``weight_grad``: per offset, blocks of gathered input and output-gradient rows, one GEMM each.
+# - ``weight_grad`` (CPU): per offset, blocks of gathered input and output-gradient rows, one GEMM each.
 
 
 def torch_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
     torch.index_select(src, 0, index, out=out)
 
 
-def torch_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
-    dst.index_add_(0, index, src.to(dst.dtype))
+def torch_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: Rulebook) -> None:
+    """``PairSum`` by one index_add_ per offset (deterministic: an offset's outputs are distinct)."""
+    for o in range(len(rulebook.starts) - 1):
+        a, b = rulebook.starts[o], rulebook.starts[o + 1]
+        if b > a:
+            out.index_add_(0, rulebook.out_index[a:b], product[a:b].to(out.dtype))
+
+
+def pair_rows(rulebook: Rulebook) -> torch.Tensor:
+    """int32 [K, N]: the row of pair (offset o, output n) in the rulebook's pair list, -1 if none (and for the
+    centre); cached in ``rulebook.cache``."""
+    rows = rulebook.cache.get("pair_rows")
+    if rows is None:
+        if rulebook.starts[-1] >= 2**31:
+            raise ValueError(f"kernel_map: {rulebook.starts[-1]} pairs overflow int32 pair rows")
+        valid = rulebook.neighbors >= 0
+        valid[valid.shape[0] // 2] = False
+        rows = (torch.cumsum(valid.view(-1), 0, dtype=torch.int32) - 1).view_as(valid).masked_fill_(~valid, -1)
+        rulebook.cache["pair_rows"] = rows
+    return rows
 
 
 def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -190,26 +212,64 @@ def _largest_offset(rulebook: Rulebook) -> int:
     return max(s[o + 1] - s[o] for o in range(len(s) - 1))
 
 
-def offset_blocks_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
-                          rulebook: Rulebook, gather: RowGather, scatter_add: RowScatterAdd,
-                          block_rows: int = 1 << 62) -> torch.Tensor:
-    """``forward`` as gather -> GEMM -> scatter-add per offset, in blocks of at most ``block_rows`` pairs (the two
-    block buffers are reused). features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None."""
+def gathered_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
+                     gather: RowGather, sum_pairs: PairSum) -> torch.Tensor:
+    """``forward`` as one gather of all pairs' input rows, a GEMM per offset, one sum per output (see above).
+    features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None -> [N, C_out]."""
     out = torch.empty((features.shape[0], weight.shape[2]), dtype=accumulation_dtype(features.dtype),
                       device=features.device)
     _centre(features, weight, bias, out)
-    rows = min(block_rows, _largest_offset(rulebook))
-    if rows:
-        gathered = features.new_empty((rows, features.shape[1]))
-        product = features.new_empty((rows, weight.shape[2]))
-        for o in range(weight.shape[0]):
-            in_o, out_o = _pairs(rulebook, o)
-            for a in range(0, in_o.shape[0], rows):
-                m = min(rows, in_o.shape[0] - a)
-                gather(features, in_o[a:a + m], gathered[:m])
-                torch.mm(gathered[:m], weight[o], out=product[:m])
-                scatter_add(out, out_o[a:a + m], product[:m])
+    num_pairs = rulebook.starts[-1]
+    if num_pairs:
+        gathered = features.new_empty((num_pairs, features.shape[1]))
+        gather(features, rulebook.in_index, gathered)
+        product = _offset_products(gathered, weight, rulebook)
+        sum_pairs(out, product, rulebook)
     return out.to(features.dtype)
+
+
+def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
+                      need_features: bool, need_weight: bool, gather: RowGather, sum_pairs: PairSum
+                      ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``backward`` by ``gathered_forward``'s scheme on the transposed problem; its gather of ``grad_out`` rows
+    also serves the weight gradient: pair (in p, out q) of offset o is the pair (in q, out p) of offset
+    K - 1 - o, whose weight gradient sums x[q]^T grad_out[p]."""
+    acc = accumulation_dtype(features.dtype)
+    num_offsets, num_pairs = weight.shape[0], rulebook.starts[-1]
+    transposed = transposed_weight(weight)
+    g_rows = None
+    if num_pairs:
+        g_rows = grad_out.new_empty((num_pairs, grad_out.shape[1]))
+        gather(grad_out, rulebook.in_index, g_rows)
+    grad_x = grad_w = None
+    if need_features:
+        grad_x = torch.empty(features.shape, dtype=acc, device=features.device)
+        _centre(grad_out, transposed, None, grad_x)
+        if num_pairs:
+            sum_pairs(grad_x, _offset_products(g_rows, transposed, rulebook), rulebook)
+        grad_x = grad_x.to(features.dtype)
+    if need_weight:
+        grad_w = torch.zeros(weight.shape, dtype=acc, device=weight.device)
+        grad_w[num_offsets // 2] = (features.T @ grad_out).to(acc)
+        if num_pairs:
+            x_rows = features.new_empty((num_pairs, features.shape[1]))
+            gather(features, rulebook.out_index, x_rows)
+            for o in range(num_offsets):
+                a, b = rulebook.starts[o], rulebook.starts[o + 1]
+                if b > a:
+                    grad_w[num_offsets - 1 - o] += (x_rows[a:b].T @ g_rows[a:b]).to(acc)
+        grad_w = grad_w.to(weight.dtype)
+    return grad_x, grad_w
+
+
+def _offset_products(gathered: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook) -> torch.Tensor:
+    """product [P, C_out]: each pair's gathered row times its offset's weight."""
+    product = gathered.new_empty((gathered.shape[0], weight.shape[2]))
+    for o in range(weight.shape[0]):
+        a, b = rulebook.starts[o], rulebook.starts[o + 1]
+        if b > a:
+            torch.mm(gathered[a:b], weight[o], out=product[a:b])
+    return product
 
 
 class Tile(NamedTuple):
@@ -319,7 +379,7 @@ def tiled_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
 
 
 def weight_grad(grad_out: torch.Tensor, features: torch.Tensor, rulebook: Rulebook, gather: RowGather,
-                block_rows: int = 1 << 62) -> torch.Tensor:
+                block_rows: int) -> torch.Tensor:
     """grad weight [K, C_in, C_out] (features' dtype): per offset, sum over its pairs of x[in]^T grad_out[out],
     in blocks of ``block_rows`` pairs."""
     num_offsets = len(rulebook.starts) - 1
@@ -343,29 +403,30 @@ def weight_grad(grad_out: torch.Tensor, features: torch.Tensor, rulebook: Rulebo
     return grad.to(features.dtype)
 
 
-def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, RowScatterAdd] | None]
+def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, PairSum] | None]
                      ) -> tuple[Callable[..., torch.Tensor], Callable[..., tuple]]:
-    """``(forward, backward)`` with ``forward``'s / ``backward``'s signatures: on CUDA the per-offset driver with
-    the row kernels ``cuda_rows(features)`` returns (torch's where it returns None), on the CPU the tiled one."""
+    """``(forward, backward)`` with ``forward``'s / ``backward``'s signatures: on the CPU the tiled driver on
+    torch's rows; on CUDA the gathered one, with the row kernels ``cuda_rows(features)`` returns (torch's where
+    it returns None)."""
 
-    def rows_of(t: torch.Tensor) -> tuple[RowGather, RowScatterAdd]:
-        return (cuda_rows(t) if t.device.type == "cuda" else None) or (torch_gather, torch_scatter_add)
+    def rows_of(t: torch.Tensor) -> tuple[RowGather, PairSum]:
+        return cuda_rows(t) or (torch_gather, torch_sum_pairs)
 
     def fast_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook
                      ) -> torch.Tensor:
         if features.device.type == "cpu":
             rows = tile_rows_for(rulebook, max(weight.shape[1:]), features.dtype)
             return tiled_forward(features, weight, bias, rulebook, rows)
-        return offset_blocks_forward(features, weight, bias, rulebook, *rows_of(features))
+        return gathered_forward(features, weight, bias, rulebook, *rows_of(features))
 
     def fast_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
                       need_features: bool, need_weight: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        if features.device.type != "cpu":
+            return gathered_backward(grad_out, features, weight, rulebook, need_features, need_weight,
+                                     *rows_of(features))
         grad_x = fast_forward(grad_out, transposed_weight(weight), None, rulebook) if need_features else None
-        grad_w = None
-        if need_weight:
-            cpu_block = CPU_BLOCK_BYTES // (max(weight.shape[1:]) * features.dtype.itemsize)
-            block = cpu_block if features.device.type == "cpu" else 1 << 62
-            grad_w = weight_grad(grad_out, features, rulebook, rows_of(features)[0], block)
+        block = CPU_BLOCK_BYTES // (max(weight.shape[1:]) * features.dtype.itemsize)
+        grad_w = weight_grad(grad_out, features, rulebook, torch_gather, block) if need_weight else None
         return grad_x, grad_w
 
     return fast_forward, fast_backward

@@ -1,6 +1,6 @@
 """Taichi submanifold convolution: the neighbour table by sorting and binary search (Taichi has no
-compare-and-swap for a hash table), and the row gathers / scatter-adds of the per-offset
-gather-GEMM-scatter on CUDA (GEMMs are torch's).
+compare-and-swap for a hash table), and the row gathers and per-output sums around the GEMMs on CUDA (GEMMs
+are torch's).
 
 Neighbour table: the voxel keys are radix-sorted with their positions; one binary search per (voxel, offset)
 for the K // 2 offsets before the centre, each hit also written as the mirror offset's pair (as the Warp
@@ -112,12 +112,16 @@ def _gather_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti
 
 
 @ti.kernel
-def _scatter_add_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti.i64, ndim=1),
-                      dst: ti.types.ndarray(ndim=2)):
-    # Rows of one call have distinct indices: a plain read-modify-write, no atomics.
-    for r, c in ti.ndrange(index.shape[0], src.shape[1]):
-        d = index[r]
-        dst[d, c] = dst[d, c] + src[r, c]
+def _sum_pair_rows(product: ti.types.ndarray(ndim=2), pair_rows: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                   out: ti.types.ndarray(ndim=2)):
+    # Each output summed by its own thread, in offset order: deterministic, no atomics.
+    for n, c in ti.ndrange(out.shape[0], out.shape[1]):
+        total = out[n, c]
+        for o in range(pair_rows.shape[0]):
+            r = pair_rows[o, n]
+            if r >= 0:
+                total += product[r, c]
+        out[n, c] = total
 
 
 def taichi_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
@@ -127,15 +131,15 @@ def taichi_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> 
             _gather_rows(src, index, out)
 
 
-def taichi_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
-    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int64 [m], src [m, C]."""
-    if index.shape[0]:
-        with taichi_runtime.on_device(src):
-            _scatter_add_rows(src, index, dst)
+def taichi_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
+    """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C]."""
+    if out.numel():
+        with taichi_runtime.on_device(out):
+            _sum_pair_rows(product, reference.pair_rows(rulebook), out)
 
 
-def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd] | None:
-    return (taichi_gather, taichi_scatter_add) if features.dtype in _TAICHI_ROW_DTYPES else None
+def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.PairSum] | None:
+    return (taichi_gather, taichi_sum_pairs) if features.dtype in _TAICHI_ROW_DTYPES else None
 
 
 forward, backward = reference.driver_functions(_cuda_rows)

@@ -1,5 +1,5 @@
 """Warp submanifold convolution: the neighbour table from a CAS hash set over the voxel keys, and the row
-gathers / scatter-adds of the per-offset gather-GEMM-scatter on CUDA (GEMMs are torch's: cuBLAS / MKL).
+gathers and per-output sums around the GEMMs on CUDA (GEMMs are torch's: cuBLAS / MKL).
 
 Neighbour table: insert every voxel's linear key (``warp_common.hash_insert``), record each slot's voxel,
 then one lookup per (voxel, offset) for the K // 2 offsets before the centre only: a hit of voxel i from
@@ -7,8 +7,8 @@ output n through offset o is also the pair (input n, output i) of the mirror off
 by the same thread (no two threads write one entry when coords are unique). On the CPU the lookups are
 split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
-Convolution: ``reference.driver_functions``. On CUDA, per offset, these Warp kernels gather the input rows
-and scatter-add the GEMM's rows (no atomics: an offset's outputs are distinct). On the CPU, where Warp runs
+Convolution: ``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and
+sum each output's pair rows of the per-offset GEMMs (deterministic, no atomics). On the CPU, where Warp runs
 kernels on one thread, unvectorised across rows (3-4x slower than torch's row copies measured on 1e5 x 128
 rows), the tiled CPU driver runs on torch's gathers, GEMMs and sparse sums.
 """
@@ -162,14 +162,18 @@ def gather_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lan
 
 
 @wp.kernel
-def scatter_add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
-                     dst: wp.array2d(dtype=Any)):
-    """dst[index[row]] += src[row], converted to dst's dtype. Rows of one call have distinct indices, so the
-    read-modify-write needs no atomics."""
-    row, lane = wp.tid()
-    d = wp.int32(index[row])
-    for c in range(lane, src.shape[1], lanes):
-        dst[d, c] = dst[d, c] + type(dst[d, c])(src[row, c])
+def sum_pair_rows(product: wp.array2d(dtype=Any), pair_rows: wp.array2d(dtype=wp.int32), lanes: int,
+                  out: wp.array2d(dtype=Any)):
+    """out[n] += product[pair_rows[o, n]] over the offsets o with a pair (converted to out's dtype): each output
+    is summed by its own threads, in offset order (deterministic, no atomics)."""
+    n, lane = wp.tid()
+    for c in range(lane, out.shape[1], lanes):
+        total = out[n, c]
+        for o in range(pair_rows.shape[0]):
+            r = pair_rows[o, n]
+            if r >= 0:
+                total = total + type(total)(product[r, c])
+        out[n, c] = total
 
 
 def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
@@ -178,14 +182,15 @@ def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> No
     wc.launch(gather_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(out)], src)
 
 
-def warp_scatter_add(dst: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
-    """dst[index[i]] += src[i] (distinct indices): dst [M, C], index int64 [m], src [m, C]."""
-    lanes = wc.channel_lanes(src, src.shape[1])
-    wc.launch(scatter_add_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(dst)], src)
+def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
+    """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C]."""
+    lanes = wc.channel_lanes(out, out.shape[1])
+    wc.launch(sum_pair_rows, (out.shape[0], lanes),
+              [wc.arr(product), wc.arr(reference.pair_rows(rulebook)), lanes, wc.arr(out)], out)
 
 
-def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.RowScatterAdd]:
-    return warp_gather, warp_scatter_add
+def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.PairSum]:
+    return warp_gather, warp_sum_pairs
 
 
 forward, backward = reference.driver_functions(_cuda_rows)
