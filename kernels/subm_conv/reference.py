@@ -257,9 +257,17 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
             for o in range(num_offsets):
                 a, b = rulebook.starts[o], rulebook.starts[o + 1]
                 if b > a:
-                    grad_w[num_offsets - 1 - o] += (x_rows[a:b].T @ g_rows[a:b]).to(acc)
+                    _add_product(grad_w[num_offsets - 1 - o], x_rows[a:b].T, g_rows[a:b])
         grad_w = grad_w.to(weight.dtype)
     return grad_x, grad_w
+
+
+def _add_product(target: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """target += a @ b, target in the accumulation dtype of a and b's."""
+    if target.dtype == a.dtype:
+        target.addmm_(a, b)
+    else:
+        target += (a @ b).to(target.dtype)
 
 
 def _offset_products(gathered: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook) -> torch.Tensor:
@@ -396,10 +404,7 @@ def weight_grad(grad_out: torch.Tensor, features: torch.Tensor, rulebook: Rulebo
                 m = min(rows, in_o.shape[0] - a)
                 gather(features, in_o[a:a + m], x_rows[:m])
                 gather(grad_out, out_o[a:a + m], g_rows[:m])
-                if acc == features.dtype:
-                    grad[o].addmm_(x_rows[:m].T, g_rows[:m])
-                else:
-                    grad[o] += (x_rows[:m].T @ g_rows[:m]).to(acc)
+                _add_product(grad[o], x_rows[:m].T, g_rows[:m])
     return grad.to(features.dtype)
 
 
