@@ -13,7 +13,7 @@ all candidates are interleaved, so background load hits them alike; on the CPU e
 Workload: two samples of a street scene (ground plane, building walls, parked cars, poles) ray-cast by a
 spinning 32-beam sensor over several sweeps of a moving ego car, voxelized at 0.3 x 0.3 x 0.25 m on the
 360 x 360 x 32 grid: ground rings, occlusion shadows and wall scan lines, 10.4 pairs per voxel (centre
-included). ``--keep 0.35`` thins more such samples to 1e5 voxels with ~4.3 pairs per voxel.
+included). ``--keep 0.35`` thins more such samples to 1e5 voxels with 4.1 pairs per voxel.
 
 Importing this module (not running it) also registers the op with ``unilion.bench.harness``.
 """
@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
     parser.add_argument("--voxels", type=int, default=100_000)
     parser.add_argument("--keep", type=float, default=1.0,
-                        help="thin the voxels of more samples to this fraction (e.g. 0.35: ~4.3 pairs per voxel)")
+                        help="thin the voxels of more samples to this fraction (e.g. 0.35: 4.1 pairs per voxel)")
     parser.add_argument("--no-spconv", action="store_true")
     parser.add_argument("--no-idle-wait", action="store_true")
     parser.add_argument("--plain-torch", action="store_true",

@@ -121,8 +121,12 @@ def test_drivers_with_every_row_kernel(dtype):
         torch.testing.assert_close(got.float(), expected, rtol=rel, atol=rel * float(expected.abs().max()))
 
     for tile in (16, 100, 4096):
-        close(reference.tiled_forward(xd, fd, bd, kmap.rulebook, tile), want)
-        close(reference.tiled_forward(gd, reference.transposed_weight(fd), None, kmap.rulebook, tile), want_x)
+        plan = reference.tile_plan(kmap.rulebook, tile)
+        warp_plan = warp_backend.warp_plan_arrays(kmap.rulebook, tile)
+        for got, want_array in zip(warp_plan, reference.torch_plan_arrays(kmap.rulebook, tile)):
+            assert torch.equal(got, want_array)
+        close(reference.tiled_forward(xd, fd, bd, plan), want)
+        close(reference.tiled_forward(gd, reference.transposed_weight(fd), None, plan), want_x)
     rows = [(reference.torch_gather, reference.torch_sum_pairs),
             (warp_backend.warp_gather, warp_backend.warp_sum_pairs)]
     if dtype == torch.float32:  # Taichi's row kernels take float32 / float64 only

@@ -299,15 +299,17 @@ class TilePlan(NamedTuple):
     tiles: list[Tile]
 
 
-def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
-    """The rulebook regrouped by tiles of ``tile_rows`` output rows (built once per tile size, cached in
-    ``rulebook.cache``)."""
-    cached = rulebook.cache.get(("tiles", tile_rows))
-    if cached is not None:
-        return cached
-    # Without sorting: every pair (offset-major, as the rulebook lists them) gets its row in its tile's block
-    # (tile-major, offset-major: a prefix count along its offset's row of the table) and its CSR slot (its
-    # output's first slot plus the number of earlier offsets that output has); two scatters place them.
+# plan_arrays(rulebook, tile_rows) -> (in_tiled int64 [P], col int64 [P], per_piece int64 [tiles, K],
+# row_start int64 [N + 1]): the pairs tile-major / offset-major / output-sorted, each pair's CSR column (its row
+# in its tile's block) listed output-major / offset-minor, the pairs per (tile, offset), each output's first CSR slot.
+PlanArrays = Callable[[Rulebook, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def torch_plan_arrays(rulebook: Rulebook, tile_rows: int
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``PlanArrays`` without sorting: every pair (offset-major, as the rulebook lists them) gets its row in its
+    tile's block (a prefix count along its offset's row of the table) and its CSR slot (its output's first slot
+    plus the number of earlier offsets that output has); two scatters place them."""
     num_offsets, n = rulebook.neighbors.shape
     num_tiles = -(-n // tile_rows)
     padded = num_tiles * tile_rows
@@ -323,7 +325,7 @@ def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
     offset_of = torch.div(entry, padded, rounding_mode="floor")
     row_in_block = (torch.cumsum(by_tile, 2, dtype=torch.int32).view(-1).index_select(0, entry)
                     + piece_base.view(-1).index_select(0, offset_of * num_tiles + tile_of) - 1)
-    per_piece = per_piece.T
+    per_piece = per_piece.T.contiguous()
     tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
     tile_start[1:] = torch.cumsum(per_piece.sum(1), 0)
     in_tiled = torch.empty_like(rulebook.in_index)
@@ -333,13 +335,26 @@ def tile_plan(rulebook: Rulebook, tile_rows: int) -> TilePlan:
     earlier = torch.cumsum(valid, 0, dtype=torch.int32).view(-1).index_select(0, entry).long() - 1
     col = torch.empty_like(rulebook.in_index)
     col.scatter_(0, row_start.index_select(0, rulebook.out_index) + earlier, row_in_block)
-    per_piece, tile_start = per_piece.tolist(), tile_start.tolist()
+    return in_tiled, col, per_piece, row_start
+
+
+def tile_plan(rulebook: Rulebook, tile_rows: int, plan_arrays: PlanArrays = torch_plan_arrays) -> TilePlan:
+    """The rulebook regrouped by tiles of ``tile_rows`` output rows (built once per tile size, cached in
+    ``rulebook.cache``; ``plan_arrays`` computes its arrays)."""
+    cached = rulebook.cache.get(("tiles", tile_rows))
+    if cached is not None:
+        return cached
+    n = rulebook.neighbors.shape[1]
+    in_tiled, col, per_piece, row_start = plan_arrays(rulebook, tile_rows)
+    tile_start = [0]
+    for total in per_piece.sum(1).tolist():
+        tile_start.append(tile_start[-1] + total)
     tiles = []
-    for t in range(num_tiles):
+    for t, piece_counts in enumerate(per_piece.tolist()):
         a, b = t * tile_rows, min(n, (t + 1) * tile_rows)
         p0, p1 = tile_start[t], tile_start[t + 1]
         pieces, p = [], 0
-        for o, m in enumerate(per_piece[t]):
+        for o, m in enumerate(piece_counts):
             if m:
                 pieces.append((o, p, p + m))
                 p += m
@@ -358,11 +373,10 @@ def tile_rows_for(rulebook: Rulebook, channels: int, dtype: torch.dtype) -> int:
     return 1 << max(6, round(math.log2(max(rows, 1.0))))
 
 
-def tiled_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
-                  tile_rows: int) -> torch.Tensor:
-    """``forward`` by tiles of output rows (see the section comment), on the CPU."""
+def tiled_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, plan: TilePlan
+                  ) -> torch.Tensor:
+    """``forward`` by the tiles of ``plan`` (see the section comment), on the CPU."""
     dtype, acc = features.dtype, accumulation_dtype(features.dtype)
-    plan = tile_plan(rulebook, tile_rows)
     rows = plan.max_pairs
     out = torch.empty((features.shape[0], weight.shape[2]), dtype=acc)
     gathered = features.new_empty((rows, features.shape[1]))
@@ -408,11 +422,12 @@ def weight_grad(grad_out: torch.Tensor, features: torch.Tensor, rulebook: Rulebo
     return grad.to(features.dtype)
 
 
-def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, PairSum] | None]
+def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, PairSum] | None],
+                     plan_arrays: PlanArrays = torch_plan_arrays
                      ) -> tuple[Callable[..., torch.Tensor], Callable[..., tuple]]:
     """``(forward, backward)`` with ``forward``'s / ``backward``'s signatures: on the CPU the tiled driver on
-    torch's rows; on CUDA the gathered one, with the row kernels ``cuda_rows(features)`` returns (torch's where
-    it returns None)."""
+    torch's rows, its schedule from ``plan_arrays``; on CUDA the gathered one, with the row kernels
+    ``cuda_rows(features)`` returns (torch's where it returns None)."""
 
     def rows_of(t: torch.Tensor) -> tuple[RowGather, PairSum]:
         return cuda_rows(t) or (torch_gather, torch_sum_pairs)
@@ -421,7 +436,7 @@ def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, PairSu
                      ) -> torch.Tensor:
         if features.device.type == "cpu":
             rows = tile_rows_for(rulebook, max(weight.shape[1:]), features.dtype)
-            return tiled_forward(features, weight, bias, rulebook, rows)
+            return tiled_forward(features, weight, bias, tile_plan(rulebook, rows, plan_arrays))
         return gathered_forward(features, weight, bias, rulebook, *rows_of(features))
 
     def fast_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,

@@ -15,6 +15,7 @@ rows), the tiled CPU driver runs on torch's gathers, GEMMs and sparse sums.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -35,13 +36,14 @@ def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) 
     """``run(first, count)`` over contiguous row ranges covering [0, n), one per torch CPU thread, concurrently.
 
     Warp runs a CPU launch on one thread and releases the GIL meanwhile, so launches from several Python
-    threads run in parallel; ``run`` must write disjoint entries for disjoint ranges, and its kernel's module
-    must be loaded already (launched once), so that no two threads load it.
+    threads run in parallel; ``run`` must write disjoint entries for disjoint ranges and launch kernels of this
+    module only (loaded here first, so that no two threads load it).
     """
     parts = max(1, min(torch.get_num_threads(), n // min_rows))
     if parts == 1:
         run(0, n)
         return
+    wp.load_module(sys.modules[__name__], device="cpu")
     if _pool["workers"] < parts - 1:
         _pool["executor"] = ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="unilion-warp")
         _pool["workers"] = parts - 1
@@ -146,7 +148,7 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
         if device.type == "cuda":
             lookup(0, n)
         else:
-            cpu_parallel(lookup, n)  # this module is loaded: claim_slots ran
+            cpu_parallel(lookup, n)
     return table_out, int(duplicates.item())
 
 
@@ -189,8 +191,72 @@ def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference
               [wc.arr(product), wc.arr(reference.pair_rows(rulebook)), lanes, wc.arr(out)], out)
 
 
+# The CPU driver's schedule ----------------------------------------------------------------------------------
+
+
+@wp.kernel
+def count_tile_pairs(neighbors: wp.array2d(dtype=wp.int32), tile_rows: int, first_tile: int,
+                     per_piece: wp.array2d(dtype=wp.int64), row_count: wp.array(dtype=wp.int64)):
+    """Thread = tile t: its pairs per offset (the centre left out) and each of its outputs' pairs."""
+    t = first_tile + wp.tid()
+    num_offsets = neighbors.shape[0]
+    for n in range(t * tile_rows, wp.min((t + 1) * tile_rows, neighbors.shape[1])):
+        count = wp.int64(0)
+        for o in range(num_offsets):
+            if o != num_offsets / 2 and neighbors[o, n] >= 0:
+                per_piece[t, o] = per_piece[t, o] + wp.int64(1)
+                count += wp.int64(1)
+        row_count[n] = count
+
+
+@wp.kernel
+def fill_tile_pairs(neighbors: wp.array2d(dtype=wp.int32), tile_rows: int, first_tile: int,
+                    piece_row: wp.array2d(dtype=wp.int64), tile_start: wp.array(dtype=wp.int64),
+                    row_start: wp.array(dtype=wp.int64), in_tiled: wp.array(dtype=wp.int64),
+                    col: wp.array(dtype=wp.int64)):
+    """Thread = tile t, outputs in order: each pair goes to the next row of its (tile, offset) piece (piece_row
+    starts at the piece's first row in the tile's block) and to its output's next CSR slot."""
+    t = first_tile + wp.tid()
+    num_offsets = neighbors.shape[0]
+    for n in range(t * tile_rows, wp.min((t + 1) * tile_rows, neighbors.shape[1])):
+        slot = row_start[n]
+        for o in range(num_offsets):
+            i = neighbors[o, n]
+            if o != num_offsets / 2 and i >= 0:
+                row = piece_row[t, o]
+                piece_row[t, o] = row + wp.int64(1)
+                in_tiled[tile_start[t] + row] = wp.int64(i)
+                col[slot] = row
+                slot += wp.int64(1)
+
+
+def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``reference.PlanArrays`` in two passes of a thread per tile, the tiles split over concurrent launches
+    (each tile writes only its own entries). Same arrays as ``reference.torch_plan_arrays``, up to 2x faster."""
+    table = rulebook.neighbors
+    num_offsets, n = table.shape
+    num_tiles = -(-n // tile_rows)
+    per_piece = torch.zeros((num_tiles, num_offsets), dtype=torch.int64)
+    row_count = torch.empty(n, dtype=torch.int64)
+    common = [wc.arr(table), tile_rows]
+    cpu_parallel(lambda first, count: wc.launch(count_tile_pairs, count, common + [
+        first, wc.arr(per_piece), wc.arr(row_count)], table), num_tiles, min_rows=1)
+    row_start = torch.zeros(n + 1, dtype=torch.int64)
+    torch.cumsum(row_count, 0, out=row_start[1:])
+    tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
+    torch.cumsum(per_piece.sum(1), 0, out=tile_start[1:])
+    piece_row = torch.cumsum(per_piece, 1) - per_piece
+    in_tiled = torch.empty(rulebook.starts[-1], dtype=torch.int64)
+    col = torch.empty_like(in_tiled)
+    cpu_parallel(lambda first, count: wc.launch(fill_tile_pairs, count, common + [
+        first, wc.arr(piece_row), wc.arr(tile_start), wc.arr(row_start), wc.arr(in_tiled), wc.arr(col)], table),
+        num_tiles, min_rows=1)
+    return in_tiled, col, per_piece, row_start
+
+
 def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.PairSum]:
     return warp_gather, warp_sum_pairs
 
 
-forward, backward = reference.driver_functions(_cuda_rows)
+forward, backward = reference.driver_functions(_cuda_rows, warp_plan_arrays)
