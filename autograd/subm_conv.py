@@ -108,9 +108,10 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     starts = [0]
     for c in counts:
         starts.append(starts[-1] + c)
-    # int64: torch's index_add_ runs ~3x slower with int32 indices on the CPU.
-    out_index = valid.nonzero()[:, 1]  # row-major: offset-major, sorted by output
-    in_index = table[valid].long()
+    # Row-major entries: offset-major, sorted by output. int64: torch's index ops run slower on int32 on the CPU.
+    entries = valid.view(-1).nonzero().squeeze(1)
+    in_index = table.view(-1).index_select(0, entries).long()
+    out_index = entries.remainder_(max(table.shape[1], 1))
     _stats["builds"] += 1
     return KernelMap(size, dil, shape, Rulebook(table, in_index, out_index, tuple(starts), {}))
 

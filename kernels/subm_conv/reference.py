@@ -153,7 +153,8 @@ def _upcast(t: torch.Tensor) -> torch.Tensor:
 #   by offset re-reads and re-writes every output row once per offset from memory (~15 GB/s on the 2-core
 #   development machine); the tile keeps its outputs and block buffers in cache and writes each output once.
 #   Measured on 1e5 x 128 voxels: 5-8% faster than per-offset blocks on an idle machine, up to 1.5x while
-#   other jobs load the memory bus; its schedule (``tile_plan``, ~30-60 ms) is built once per kernel map.
+#   other jobs load the memory bus; its schedule (``tile_plan``: 25-50 ms at 1e5 voxels) is built once per
+#   kernel map and tile size.
 # - ``weight_grad`` (CPU): per offset, blocks of gathered input and output-gradient rows, one GEMM each.
 
 
