@@ -2,13 +2,18 @@
 
     python bench/bench_selective_scan.py                         # CPU, (8, 256, 512, 16)
     python bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16
+    python bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --warp-plans 16x4 32x8 seq
 
-Inputs as in the Mamba mixer: z, D, delta_bias, delta_softplus, one group of B/C, float32.
+Inputs as in the Mamba mixer: z, D, delta_bias, delta_softplus, one group of B/C, float32. GB/s counts the
+bytes a pass must move at least (forward: read u, delta, z, B, C, write y; backward: read u, delta, z, dy,
+B, C, write du, ddelta, dz, dB, dC). ``--warp-plans`` also times the Warp kernels alone under other
+schedules (``CHUNKxSUB`` chunk-parallel, ``seq`` one thread per channel).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import time
 from collections.abc import Callable
@@ -73,6 +78,36 @@ def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype) -> di
     return {"forward": fwd, "fwd+bwd": fwd_bwd, "backward": bwd}
 
 
+def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
+    """Bytes each pass must move at least, per phase."""
+    batch, dim, length, n = shape
+    rows, bc = batch * dim * length, batch * n * length
+    fwd, bwd = (4 * rows + 2 * bc) * itemsize, (7 * rows + 4 * bc) * itemsize
+    return {"forward": fwd, "fwd+bwd": fwd + bwd, "backward": bwd}
+
+
+def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype
+                    ) -> dict[str, dict[str, Callable[[], None]]]:
+    """Kernel-level calls of the Warp scan (float32/float64 only) under explicit schedules."""
+    from unilion.kernels.selective_scan import warp as warp_scan
+
+    batch, dim, length, n = shape
+    u, delta, A, B, C, D, z, bias = make_inputs(batch, dim, length, n, device, dtype, False)
+    args = (u, delta, A, B.unsqueeze(1).contiguous(), C.unsqueeze(1).contiguous(), D, z, bias, True)
+    grad = torch.randn_like(u)
+    calls: dict[str, dict[str, Callable[[], None]]] = {}
+    for name in plans:
+        chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if name == "seq" else map(int, name.split("x"))
+        plan = warp_scan.Plan(name != "seq", chunk, sub)
+        saved = warp_scan.forward(*args, True, plan)[2]
+        calls[f"warp[{name}]"] = {
+            "forward": functools.partial(warp_scan.forward, *args, False, plan),
+            "fwd+bwd": lambda plan=plan: warp_scan.backward(grad, None, *args, warp_scan.forward(*args, True, plan)[2], plan),
+            "backward": functools.partial(warp_scan.backward, grad, None, *args, saved, plan),
+        }
+    return calls
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shape", type=int, nargs=4, default=[8, 256, 512, 16], metavar=("BATCH", "DIM", "L", "N"))
@@ -81,12 +116,14 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16", "float64"])
+    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB|seq")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape
     print(f"selective_scan {args.device} batch={batch} dim={dim} L={length} N={n} {args.dtype} "
           f"(z, D, delta_bias, softplus); torch threads={torch.get_num_threads()}")
     calls = {backend: cases(backend, args.shape, args.device, dtype) for backend in args.backends}
+    calls.update(warp_plan_calls(args.warp_plans, args.shape, args.device, dtype))
     sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
     for _ in range(args.warmup):
         for by_phase in calls.values():
@@ -100,11 +137,14 @@ def main() -> None:
             for phase, fn in by_phase.items():
                 times.setdefault((backend, phase), []).append(time_ms(fn, args.device))
     phases = ["forward", "fwd+bwd", "backward"]
-    print(f"{'backend':<10}" + "".join(f"{p + ' ms (median / min)':>28}" for p in phases))
+    moved = min_bytes(args.shape, torch.finfo(dtype).bits // 8)
+    print(f"{'backend':<14}" + "".join(f"{p + ' ms median / min (GB/s)':>36}" for p in phases))
     for backend in calls:
-        row = "".join(f"{statistics.median(times[backend, p]):>17.2f} / {min(times[backend, p]):>8.2f}"
-                      for p in phases)
-        print(f"{backend:<10}{row}")
+        row = ""
+        for p in phases:
+            med = statistics.median(times[backend, p])
+            row += f"{med:>19.3f} / {min(times[backend, p]):>7.3f} ({moved[p] / med / 1e6:>5.0f})"
+        print(f"{backend:<14}{row}")
 
 
 if __name__ == "__main__":

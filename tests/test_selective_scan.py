@@ -122,6 +122,34 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
         assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
 
 
+@pytest.mark.parametrize("chunk,sub", [(16, 4), (32, 8), (64, 64)])
+@pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
+                                  Case(150, 4, z=False, D=False, bias=False, softplus=False),
+                                  Case(300, 1, last=False, groups=4)], ids=str)
+def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, case):
+    """The CUDA schedule (one thread per (chunk, channel), carries across chunks), run on the CPU."""
+    from unilion.kernels.selective_scan import reference, warp
+
+    x = make_inputs(case, dtype=torch.float64, seed=5)
+    B, C = (x[k] if case.groups else x[k].unsqueeze(1) for k in ("B", "C"))
+    args = (x["u"], x["delta"], x["A"], B.contiguous(), C.contiguous(), x["D"], x["z"], x["delta_bias"],
+            case.softplus)
+    plan = warp.Plan(True, chunk, sub)
+    out, last, saved = warp.forward(*args, True, plan)
+    ref_out, ref_last, ref_saved = reference.forward(*args, True)
+    assert saved.shape == (case.batch, case.dim, math.ceil(case.length / chunk), case.n)
+    assert rel_err(out, ref_out) < 1e-12 and rel_err(last, ref_last) < 1e-12
+    g = torch.Generator().manual_seed(9)
+    grad_out = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    grad_last = torch.randn(last.shape, generator=g, dtype=torch.float64) if case.last else None
+    got = warp.backward(grad_out, grad_last, *args, saved, plan)
+    ref = reference.backward(grad_out, grad_last, *args, ref_saved)
+    for name, a, b in zip(("du", "ddelta", "dA", "dB", "dC", "dD", "dz", "ddelta_bias"), got, ref):
+        assert (a is None) == (b is None), name
+        if a is not None:
+            assert rel_err(a, b) < 1e-11, name
+
+
 @pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
 def test_backward_float64_matches_reference_across_chunks(backend_name):
     case = Case(150, 4, groups=2, batch=2, dim=4)

@@ -1,21 +1,29 @@
 """Warp selective scan (Mamba S6): forward and chunked-recompute backward, one source for CPU and CUDA.
 
-One Warp thread runs one channel (b, d) through the whole sequence with its N-state in registers (an
-N-vector). The forward saves the state at the start of every ``CHUNK`` steps; the backward walks the
-chunks in reverse, recomputes each chunk's states from its saved start (into thread-local storage, in
-sub-chunks of ``SUB`` steps) and runs the reverse recurrence over them. Memory: inputs, the
-(batch, dim, L / CHUNK, N) chunk states and the gradients; never the (batch, dim, L, N) state. The
-pointwise parts (bias + softplus of delta, the silu(z) gate and their derivatives) are fused in.
+The sequence is cut into chunks of ``chunk`` steps; a thread runs one channel (b, d) over one chunk or over
+all of them with its N-state in registers (an N-vector). The forward saves the state at the start of every
+chunk; the backward walks a chunk in reverse, recomputes its states from the saved start (into
+thread-local storage, in sub-chunks of ``sub`` steps) and runs the reverse recurrence over them. Memory:
+inputs, the (batch, dim, L / chunk, N) chunk states and the gradients; never the (batch, dim, L, N) state.
+The pointwise parts (bias + softplus of delta, the silu(z) gate and their derivatives) are fused in.
 
-CPU: Warp runs a launch on one thread, so a launch is split into contiguous shards of channels that run
-concurrently on a small thread pool (a Warp CPU launch releases the GIL). Shards hold whole (batch, group)
-blocks, so the dB/dC rows a shard accumulates into (Warp's CPU atomics are plain adds) are its own.
-float32 CPU kernels vectorise: the N-wide state update (branch-free polynomial exp; compiled with
-reassociation so the C.h reduction vectorises too) and, per chunk, the pointwise softplus/sigmoid/silu,
-computed as loops over the chunk's time steps into thread-local arrays before the sequential recurrence.
-CUDA: the backward sums dB/dC over blocks of ``BLOCK`` channels of one (batch, group) with tile
-reductions before its atomics (when the group size allows; otherwise channels are numbered
-batch-fastest, so a warp's 32 threads add into 32 different batch rows).
+Two schedules (``Plan``):
+- sequential (CPU): one thread per channel walks every chunk. Warp runs a CPU launch on one thread, so the
+  channels are cut into contiguous shards that run concurrently on a small thread pool (a Warp CPU launch
+  releases the GIL). float32 CPU kernels vectorise: the N-wide state update (branch-free polynomial exp;
+  compiled with reassociation so the C.h reduction vectorises too) and, per chunk, the pointwise
+  softplus/sigmoid/silu, computed over the chunk's steps into thread-local arrays before the recurrence.
+- chunk-parallel (CUDA): one thread per (chunk, channel), as a linear recurrence splits: a chunk run from a
+  zero state ends in ``local_end``; the true end is ``local_end + exp(A * sum(dt)) * start``. Forward: (1)
+  every chunk's local end and sum(dt), (2) one thread per channel carries the states across the chunks,
+  (3) every chunk reruns from its true start and writes y. Backward likewise for the reverse carry dL/dh:
+  (1) every chunk's local carry from zero (needs only dy, C and dt), (2) the carry across chunks, (3) the
+  recompute-and-reverse pass of the sequential kernel on every chunk at once. dA, dD, d(delta_bias) are
+  summed per (channel, chunk) row and reduced after the launch.
+Shards and thread blocks hold whole (batch, group) blocks of one chunk, so the dB/dC rows a shard adds into
+(Warp's CPU atomics are plain adds) are its own; on CUDA a block of ``block`` channels of one (batch,
+group) sums its dB/dC with tile reductions before one atomic per state (when the group size allows;
+otherwise channels are numbered batch-fastest, so a warp's 32 threads add into 32 different batch rows).
 
 Layout handed to the kernels: u, delta, z, out and their gradients flat over (batch, dim, L); A as
 (dim,) N-vectors; B, C transposed to (batch, groups, L) rows of N-vectors; D, delta_bias (dim,).
@@ -23,6 +31,7 @@ Layout handed to the kernels: u, delta, z, out and their gradients flat over (ba
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
 import concurrent.futures
+import dataclasses
 import functools
 import types
 from typing import Any
@@ -31,23 +40,46 @@ import torch
 
 from unilion.kernels import warp_runtime
 
-CHUNK = 64           # steps between saved states (backward memory: L / CHUNK states per channel)
-SUB_CPU = 64         # steps recomputed into thread-local storage at a time (CPU: one sub-chunk per chunk)
-SUB_CUDA = 16        # smaller on CUDA: thread-local arrays live in (L1-cached) local memory
+CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHUNK states per channel)
+SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time (one sub-chunk per chunk)
+CHUNK_CUDA = 16      # CUDA: short chunks give (chunks x channels) threads enough to fill the GPU
+SUB_CUDA = 4         # CUDA: thread-local arrays live in (L1-cached) local memory, so keep them small
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a launch walks the sequence: ``parallel`` one thread per (chunk, channel), else per channel."""
+
+    parallel: bool
+    chunk: int
+    sub: int
+
+    def __post_init__(self) -> None:
+        if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
+            raise ValueError(f"plan: chunk ({self.chunk}) must be a positive multiple of sub ({self.sub})")
+
+    @staticmethod
+    def for_device(device: torch.device) -> "Plan":
+        """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU."""
+        return Plan(True, CHUNK_CUDA, SUB_CUDA) if device.type == "cuda" else Plan(False, CHUNK, SUB_CPU)
+
+    def chunks(self, length: int) -> int:
+        return -(-length // self.chunk)
 
 _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-zeros -ffp-contract=fast"
 
 
 @functools.cache
-def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> types.SimpleNamespace:
-    """Forward and backward kernels for state size ``n``, scalar type ``float32``/``float64``, device kind,
-    whether the output is gated by silu(z), and whether the backward reduces dB/dC over the channels of a
-    thread block before its atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group))."""
+def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int
+             ) -> types.SimpleNamespace:
+    """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
+    gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
+    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
-    sub = SUB_CUDA if cuda else SUB_CPU
+    CHUNK = chunk  # noqa: N806 (a compile-time constant of the kernels below)
     nsub = CHUNK // sub
     sub_states = wp.types.matrix(shape=(nsub, n), dtype=scalar)
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
@@ -154,25 +186,42 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> 
             x[i] = sg * (one + x[i] * (one - sg))
         return x
 
+    @wp.func(inline=True)
+    def work_item(tid: int, batch: int, dim: int, length: int, batch_major: int, parallel: int) -> wp.vec4i:
+        """-> (b, d, first chunk, end chunk) of thread ``tid``: one chunk (parallel) or all of them."""
+        nchunks = (length + CHUNK - 1) // CHUNK
+        c = tid
+        k_lo = 0
+        k_hi = nchunks
+        if parallel != 0:
+            c = tid % (batch * dim)
+            k_lo = tid // (batch * dim)
+            k_hi = k_lo + 1
+        bd = channel(c, batch, dim, batch_major)
+        return wp.vec4i(bd[0], bd[1], k_lo, k_hi)
+
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
-                     batch_major: int, use_softplus: int, save: int,
+                     batch_major: int, use_softplus: int, save: int, parallel: int,
                      u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                      Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                      z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
                      out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec)):
-        bd = channel(wp.tid() + offset, batch, dim, batch_major)
-        row = bd[0] * dim + bd[1]
+        # parallel: ``states`` holds every chunk's true start state (from ``carry_states``) and is read
+        item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
+        row = item[0] * dim + item[1]
         base = row * length
-        bc = (bd[0] * groups + bd[1] // group_size) * length
-        a = A[bd[1]]
-        dd = D[bd[1]]
-        db = bias[bd[1]]
-        h = vec()
-        gates = chunk_steps()
+        bc = (item[0] * groups + item[1] // group_size) * length
+        a = A[item[1]]
+        dd = D[item[1]]
+        db = bias[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
-        for k in range(nchunks):
-            if save != 0:
+        h = vec()
+        if parallel != 0:
+            h = states[row * nchunks + item[2]]
+        gates = chunk_steps()
+        for k in range(item[2], item[3]):
+            if save != 0 and parallel == 0:
                 states[row * nchunks + k] = h
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
@@ -189,11 +238,90 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> 
                 if wp.static(gated):
                     y = y * gates[t - t0]
                 out[base + t] = y
-        last[row] = h
+        if item[3] == nchunks:
+            last[row] = h
+
+    @wp.kernel(module="unique", module_options=options)
+    def chunk_ends(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
+                   use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
+                   A: wp.array(dtype=vec), Bt: wp.array(dtype=vec), bias: wp.array(dtype=scalar),
+                   ends: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar)):
+        """Parallel forward, pass 1: each (chunk, channel) runs its chunk from a zero state."""
+        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        row = item[0] * dim + item[1]
+        base = row * length
+        bc = (item[0] * groups + item[1] // group_size) * length
+        a = A[item[1]]
+        nchunks = (length + CHUNK - 1) // CHUNK
+        t0 = item[2] * CHUNK
+        t1 = wp.min(t0 + CHUNK, length)
+        dts = load_chunk(delta, base, t0, t1, bias[item[1]])
+        if use_softplus != 0:
+            dts = map_softplus(dts)
+        h = vec()
+        total = zero
+        for t in range(t0, t1):
+            dt = dts[t - t0]
+            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
+            total += dt
+        ends[row * nchunks + item[2]] = h
+        dt_sums[row * nchunks + item[2]] = total
+
+    @wp.kernel(module="unique", module_options=options)
+    def carry_states(dim: int, nchunks: int, reverse: int, A: wp.array(dtype=vec),
+                     local: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar), initial: wp.array(dtype=vec),
+                     has_initial: int, carried: wp.array(dtype=vec)):
+        """Parallel pass 2, one thread per channel row (b * dim + d): carried[k] is what enters chunk k,
+        walking the chunks forwards (states) or backwards (reverse: dL/dh from the later steps)."""
+        row = wp.tid()
+        a = A[row % dim]
+        h = vec()
+        if has_initial != 0:
+            h = initial[row]
+        for i in range(nchunks):
+            k = i
+            if reverse != 0:
+                k = nchunks - 1 - i
+            carried[row * nchunks + k] = h
+            h = wp.cw_mul(vexp(dt_sums[row * nchunks + k] * a), h) + local[row * nchunks + k]
+
+    @wp.kernel(module="unique", module_options=options)
+    def chunk_carries(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
+                      use_softplus: int, delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
+                      Ct: wp.array(dtype=vec), z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
+                      dout: wp.array(dtype=scalar), carries: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar)):
+        """Parallel backward, pass 1: each (chunk, channel) runs the reverse recurrence of dL/dh over its
+        chunk from a zero carry (it needs no states: dL/dh_t = exp(dt A) dL/dh_(t+1) + dy_t C_t)."""
+        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        row = item[0] * dim + item[1]
+        base = row * length
+        bc = (item[0] * groups + item[1] // group_size) * length
+        a = A[item[1]]
+        nchunks = (length + CHUNK - 1) // CHUNK
+        t0 = item[2] * CHUNK
+        t1 = wp.min(t0 + CHUNK, length)
+        dts = load_chunk(delta, base, t0, t1, bias[item[1]])
+        if use_softplus != 0:
+            dts = map_softplus(dts)
+        gates = chunk_steps()
+        if wp.static(gated):
+            gates = map_silu(load_chunk(z, base, t0, t1, zero))
+        carry = vec()
+        total = zero
+        for tr in range(t0, t1):
+            t = t1 - 1 - (tr - t0)
+            dy = dout[base + t]
+            if wp.static(gated):
+                dy = dy * gates[t - t0]
+            dt = dts[t - t0]
+            carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
+            total += dt
+        carries[row * nchunks + item[2]] = carry
+        dt_sums[row * nchunks + item[2]] = total
 
     @wp.kernel(module="unique", module_options=options)
     def scan_backward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
-                      batch_major: int, use_softplus: int, has_dlast: int,
+                      batch_major: int, use_softplus: int, has_dlast: int, parallel: int,
                       u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                       Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                       z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar), states: wp.array(dtype=vec),
@@ -202,16 +330,23 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> 
                       dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dB_flat: wp.array(dtype=scalar),
                       dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=vec),
                       dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar)):
-        bd = channel(wp.tid() + offset, batch, dim, batch_major)
-        row = bd[0] * dim + bd[1]
+        # parallel: ``dlast`` holds the carry entering every chunk (from ``carry_states``); the dA, dD and
+        # d(delta_bias) rows are per (channel, chunk)
+        item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
+        row = item[0] * dim + item[1]
         base = row * length
-        bc = (bd[0] * groups + bd[1] // group_size) * length
-        a = A[bd[1]]
-        dd = D[bd[1]]
-        db = bias[bd[1]]
+        bc = (item[0] * groups + item[1] // group_size) * length
+        a = A[item[1]]
+        dd = D[item[1]]
+        db = bias[item[1]]
+        nchunks = (length + CHUNK - 1) // CHUNK
         # carry = dL/dh_t arriving from step t + 1 (through exp(dt A)) or from the last state
         carry = vec()
-        if has_dlast != 0:
+        out_row = row
+        if parallel != 0:
+            carry = dlast[row * nchunks + item[2]]
+            out_row = row * nchunks + item[2]
+        elif has_dlast != 0:
             carry = dlast[row]
         dA_acc = vec()
         dD_acc = zero
@@ -224,9 +359,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> 
             dsps[i] = one
         gates = chunk_steps()
         dgates = chunk_steps()
-        nchunks = (length + CHUNK - 1) // CHUNK
-        for kr in range(nchunks):
-            k = nchunks - 1 - kr
+        for kr in range(item[2], item[3]):
+            k = item[3] - 1 - (kr - item[2])
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
             # pointwise factors of the chunk's steps
@@ -289,11 +423,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool) -> 
                     du[base + t] = dy * dd + dt * gb
                     dD_acc += dy * ut
                     carry = wp.cw_mul(decays[t - s0], g)
-        dA_rows[row] = dA_acc
-        dD_rows[row] = dD_acc
-        dbias_rows[row] = dbias_acc
+        dA_rows[out_row] = dA_acc
+        dD_rows[out_row] = dD_acc
+        dbias_rows[out_row] = dbias_acc
 
-    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, vec=vec,
+    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, chunk_ends=chunk_ends,
+                                 carry_states=carry_states, chunk_carries=chunk_carries, vec=vec,
                                  block_dim=BLOCK if tiled else 0)
 
 
@@ -347,13 +482,13 @@ def _flat(t: torch.Tensor) -> Any:
 
 def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool) -> tuple[Any, list[int], list[Any]]:
+            delta_softplus: bool, plan: Plan) -> tuple[Any, list[int], list[Any]]:
     """Kernels, size/flag arguments and input arrays shared by the forward and backward launches."""
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
     tiled = cuda and (dim // groups) % BLOCK == 0
-    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled)
+    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
@@ -363,49 +498,93 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     return ks, sizes, arrays
 
 
+def _carry(ks: Any, u: torch.Tensor, A: torch.Tensor, local: torch.Tensor, dt_sums: torch.Tensor,
+           initial: torch.Tensor | None, reverse: bool) -> torch.Tensor:
+    """Parallel pass 2: (batch, dim, chunks, N) what enters every chunk, from the chunks' local results."""
+    batch, dim, nchunks, _ = local.shape
+    carried = torch.empty_like(local)
+    warp_runtime.launch(ks.carry_states, batch * dim,
+                        [dim, nchunks, int(reverse), _rows(A, ks.vec), _rows(local, ks.vec), _flat(dt_sums),
+                         _rows(local if initial is None else initial.contiguous(), ks.vec), int(initial is not None),
+                         _rows(carried, ks.vec)], like=u)
+    return carried
+
+
 def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, save_for_backward: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, L/CHUNK, N) or None).
+            delta_softplus: bool, save_for_backward: bool, plan: Plan | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, chunks, N) or None).
 
-    Inputs as in ``reference`` (contiguous, float32 or float64, B/C 4-D)."""
+    Inputs as in ``reference`` (contiguous, float32 or float64, B/C 4-D). ``plan`` overrides the device's
+    schedule (``Plan.for_device``); ``backward`` must be given the same."""
     batch, dim, length = u.shape
     n = A.shape[1]
-    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    plan = plan or Plan.for_device(u.device)
+    nchunks = plan.chunks(length)
+    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
     out = torch.empty_like(u)
     last = u.new_zeros(batch, dim, n)
-    states = u.new_empty(batch, dim, -(-length // CHUNK) if save_for_backward else 0, n)
-    _launch(ks.forward, batch * dim, dim // B.shape[1],
-            [*sizes, int(save_for_backward), *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
+    channels = batch * dim
+    if plan.parallel and channels * nchunks > 0:
+        ends = u.new_empty(batch, dim, nchunks, n)
+        dt_sums = u.new_empty(batch, dim, nchunks)
+        warp_runtime.launch(ks.chunk_ends, channels * nchunks,
+                            [*sizes, *arrays[:4], arrays[7], _rows(ends, ks.vec), _flat(dt_sums)], like=u)
+        states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
+        _launch(ks.forward, channels * nchunks, dim // B.shape[1],
+                [*sizes, 0, 1, *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
+    else:
+        states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
+        _launch(ks.forward, channels, dim // B.shape[1],
+                [*sizes, int(save_for_backward), 0, *arrays, _flat(out), _rows(last, ks.vec),
+                 _rows(states, ks.vec)], u)
     return out, last, states if save_for_backward else None
 
 
 def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
              A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None,
-             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None
-             ) -> tuple[torch.Tensor | None, ...]:
+             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None,
+             plan: Plan | None = None) -> tuple[torch.Tensor | None, ...]:
     """-> (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias), None where the input is None.
 
-    ``saved``: the chunk states from ``forward``; ``grad_last``: gradient of the last state, or None."""
+    ``saved``: the chunk states from ``forward`` (same ``plan``); ``grad_last``: gradient of the last
+    state, or None."""
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
     if saved is None:
-        saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True)[2]
-    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
+    plan = plan or Plan.for_device(u.device)
+    nchunks = plan.chunks(length)
+    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+    grad_out = grad_out.contiguous()
     du = torch.empty_like(u)
     ddelta = torch.empty_like(u)
     dz = torch.empty_like(u) if z is not None else u.new_empty(0)
     dBt = u.new_zeros(batch, groups, length, n)
     dCt = u.new_zeros(batch, groups, length, n)
-    dA_rows = u.new_zeros(batch, dim, n)
-    dD_rows = u.new_zeros(batch, dim)
-    dbias_rows = u.new_zeros(batch, dim)
-    dlast = grad_last if grad_last is not None else u.new_zeros(1, n)
-    _launch(ks.backward, batch * dim, dim // groups,
-            [*sizes, int(grad_last is not None), *arrays, _rows(saved, ks.vec), _flat(grad_out.contiguous()),
-             _rows(dlast.contiguous(), ks.vec), _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec),
+    channels = batch * dim
+    parallel_launch = plan.parallel and channels * nchunks > 0
+    rows = nchunks if parallel_launch else 1
+    dA_rows = u.new_zeros(batch, dim, rows, n)
+    dD_rows = u.new_zeros(batch, dim, rows)
+    dbias_rows = u.new_zeros(batch, dim, rows)
+    if parallel_launch:
+        local = u.new_empty(batch, dim, nchunks, n)
+        dt_sums = u.new_empty(batch, dim, nchunks)
+        warp_runtime.launch(ks.chunk_carries, channels * nchunks,
+                            [*sizes, arrays[1], arrays[2], arrays[4], arrays[6], arrays[7], _flat(grad_out),
+                             _rows(local, ks.vec), _flat(dt_sums)], like=u)
+        dlast = _carry(ks, u, A, local, dt_sums, grad_last, reverse=True)
+        threads = channels * nchunks
+    else:
+        dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
+        threads = channels
+    _launch(ks.backward, threads, dim // groups,
+            [*sizes, int(grad_last is not None), int(parallel_launch), *arrays, _rows(saved, ks.vec),
+             _flat(grad_out), _rows(dlast, ks.vec), _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec),
              _rows(dCt, ks.vec), _flat(dBt), _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)],
             u, ks.block_dim)
-    return (du, ddelta, dA_rows.sum(0), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
-            dD_rows.sum(0) if D is not None else None, dz if z is not None else None,
-            dbias_rows.sum(0) if delta_bias is not None else None)
+    return (du, ddelta, dA_rows.sum((0, 2)), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
+            dD_rows.sum((0, 2)) if D is not None else None, dz if z is not None else None,
+            dbias_rows.sum((0, 2)) if delta_bias is not None else None)
