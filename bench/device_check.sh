@@ -2,7 +2,8 @@
 # On the GPU machine (see ../shared/device/README.md), after Warp and Taichi are in /tmp/site:
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
-# STEPS (space-separated: tests ops scan mixer subm lift) picks a subset.
+# STEPS (space-separated: tests ops scan mixer subm lift) picks a subset; SCAN_BACKENDS the scan's backends
+# (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB or seq).
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1
@@ -18,10 +19,15 @@ step() {  # step NAME TIMEOUT_S COMMAND...: run with a time limit, log to $OUT/N
   echo "rc=$?" >> "$OUT/$name.log"
   tail -n 30 "$OUT/$name.log"
 }
-has tests && step tests 200 python3 -m pytest -q -p no:cacheprovider tests -k cuda
-has scan && step scan 150 bash -c 'for d in float32 bfloat16; do python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype $d --repeat 5 --warmup 1; done'
+has tests && step tests ${TESTS_TIMEOUT:-400} python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-}
+scan_backends=${SCAN_BACKENDS:-warp taichi reference}
+has scan && step scan 240 bash -c "python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 \
+  --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 &&
+  python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 \
+  --backends $scan_backends --repeat 7 --warmup 2"
 has ops && step ops 100 python3 bench/gpu.py --out "$OUT/ops.json"
-has mixer && step mixer 60 python3 bench/bench_mamba_mixer.py --device cuda
-has subm && [ -f bench/bench_subm_conv.py ] && step subm 90 python3 bench/bench_subm_conv.py --device cuda --no-idle-wait
-has lift && [ -f bench/bench_camera_lift.py ] && step lift 60 python3 bench/bench_camera_lift.py --device cuda
+has mixer && step mixer 150 python3 bench/bench_mamba_mixer.py --device cuda
+has subm && step subm 240 bash -c 'for d in float32 float16; do python3 bench/bench_subm_conv.py --device cuda \
+  --no-idle-wait --keep 0.35 --dtype $d; done'
+has lift && step lift 120 python3 bench/bench_camera_lift.py --device cuda
 exit 0
