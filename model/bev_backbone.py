@@ -8,6 +8,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from unilion.model.config import ModelConfig
+
 BN_EPS = 1e-3  # OpenPCDet / mmdet3d BEV norms: eps 1e-3, momentum 0.01
 BN_MOMENTUM = 0.01
 
@@ -105,10 +107,10 @@ class BEVBackbone(nn.Module):
         self.out_channels = self.neck.out_channels
 
     @classmethod
-    def from_config(cls, config: object) -> BEVBackbone:
+    def from_config(cls, config: ModelConfig) -> BEVBackbone:
         """From a ``ModelConfig`` (``bev``; input channels = dim * output Z)."""
-        bev = config.bev  # type: ignore[attr-defined]
-        return cls(config.bev_in_channels, bev.layer_nums, bev.layer_strides, bev.num_filters,  # type: ignore[attr-defined]
+        bev = config.bev
+        return cls(config.bev_in_channels, bev.layer_nums, bev.layer_strides, bev.num_filters,
                    bev.upsample_strides, bev.num_upsample_filters)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ from unilion.autograd.camera_geometry import num_depth_bins
 from unilion.autograd.camera_lift import camera_lift, project_points_to_cameras
 from unilion.autograd.sparse_voxels import SparseVoxels
 from unilion.autograd.voxelize import check_grid
+from unilion.model.config import ModelConfig
 from unilion.model.depth_net import DepthNet, depth_loss, depth_targets
 from unilion.model.fpn import GeneralizedLSSFPN
 from unilion.model.image_backbone import ImageBackbone
@@ -59,10 +60,10 @@ class CameraEncoder(nn.Module):
         self.out_channels = out_channels
 
     @classmethod
-    def from_config(cls, config: object) -> CameraEncoder:
+    def from_config(cls, config: ModelConfig) -> CameraEncoder:
         """From a ``ModelConfig`` (``grid``, ``dim``, ``camera``)."""
-        grid, cam = config.grid, config.camera  # type: ignore[attr-defined]
-        return cls(grid.point_range, grid.voxel_size, config.dim, cam.backbone, cam.weights,  # type: ignore[attr-defined]
+        grid, cam = config.grid, config.camera
+        return cls(grid.point_range, grid.voxel_size, config.dim, cam.backbone, cam.weights,
                    cam.fpn_channels, cam.depth_channels, cam.depth_bins, cam.top_k, cam.depth_loss_weight)
 
     def lidar_depth(self, points: torch.Tensor | None, batch_idx: torch.Tensor | None, cam2ego: torch.Tensor,

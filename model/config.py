@@ -28,7 +28,7 @@ from unilion.autograd.camera_geometry import num_depth_bins
 from unilion.autograd.voxelize import check_grid
 
 __all__ = [
-    "BEVConfig", "Backbone3DConfig", "CameraConfig", "GridConfig", "LidarConfig", "MambaConfig", "ModelConfig",
+    "BEVConfig", "Backbone3DConfig", "CameraConfig", "ConfigError", "GridConfig", "LidarConfig", "MambaConfig", "ModelConfig",
     "TemporalConfig", "VoxelGenerationConfig", "available_configs", "config_from_dict", "config_to_dict",
     "load_config",
 ]

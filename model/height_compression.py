@@ -35,7 +35,6 @@ class HeightCompression(nn.Module):
         batch = voxels.batch_size
         coords = voxels.coords.long()
         cell = (coords[:, 1] * y_size + coords[:, 2]) * x_size + coords[:, 3]  # z-major position in the sample
-        dense = voxels.features.new_zeros(batch, z_size * y_size * x_size, channels)
-        dense = dense.index_put((coords[:, 0], cell), voxels.features)
-        # (B, Z*Y*X, C) -> (B, C, Z, Y, X) -> (B, C*Z, Y, X)
-        return dense.transpose(1, 2).reshape(batch, channels * z_size, y_size, x_size)
+        dense = voxels.features.new_zeros(batch, channels, z_size * y_size * x_size)
+        dense[coords[:, 0], :, cell] = voxels.features  # indexed rows are [N, C]; no transposed copy
+        return dense.view(batch, channels * z_size, y_size, x_size)  # (B, C, Z, Y, X) as (B, C*Z, Y, X)

@@ -14,6 +14,7 @@ from unilion.autograd import checks
 from unilion.autograd.scatter_reduce import gather_rows, scatter_reduce
 from unilion.autograd.sparse_voxels import SparseVoxels
 from unilion.autograd.voxelize import check_grid, voxelize
+from unilion.model.config import ModelConfig
 
 NORM_EPS = 1e-3  # OpenPCDet / mmdet3d VFE norms: eps 1e-3, momentum 0.01
 NORM_MOMENTUM = 0.01
@@ -93,9 +94,9 @@ class LidarEncoder(nn.Module):
         self.register_buffer("_size", torch.tensor(self.voxel_size), persistent=False)
 
     @classmethod
-    def from_config(cls, config: object) -> LidarEncoder:
+    def from_config(cls, config: ModelConfig) -> LidarEncoder:
         """From a ``ModelConfig`` (uses ``grid`` and ``lidar``)."""
-        grid, lidar = config.grid, config.lidar  # type: ignore[attr-defined]
+        grid, lidar = config.grid, config.lidar
         return cls(grid.point_range, grid.voxel_size, lidar.in_channels, lidar.num_filters, lidar.norm)
 
     def point_features(self, points: torch.Tensor, point2voxel: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
@@ -115,6 +116,7 @@ class LidarEncoder(nn.Module):
         checks.tensor("points", points, ndim=2, dtypes=(torch.float32, torch.float64))
         if points.shape[1] < self.in_channels:
             raise ValueError(f"points: expected at least {self.in_channels} columns, got shape {tuple(points.shape)}")
+        checks.tensor("batch_idx", batch_idx, ndim=1, dtypes=checks.INDEX_DTYPES, shape=(points.shape[0],))
         checks.positive_int("batch_size", batch_size)
         if points.shape[0] and int(batch_idx.max()) >= batch_size:
             raise ValueError(f"batch_idx: entries must lie in [0, {batch_size})")
