@@ -63,9 +63,8 @@ def test_index_and_metadata(tiny, source):
     np.testing.assert_array_equal(source.class_labels(_index(source, "scene-0001", 4)), sample.labels)
 
 
-def test_split_by_scene_names(tiny):
-    only = NuScenesSource(tiny.root, tiny.version, split=["scene-0002"], nusc=NuScenesSource(
-        tiny.root, tiny.version).nusc)
+def test_split_by_scene_names(tiny, source):
+    only = NuScenesSource(tiny.root, tiny.version, split=["scene-0002"], nusc=source.nusc)
     assert len(only) == KEY_FRAMES and {only.frame_info(i).scene_id for i in range(len(only))} == {"scene-0002"}
     with pytest.raises(ValueError, match="none of its scenes"):
         NuScenesSource(tiny.root, tiny.version, split="mini_val", nusc=only.nusc)
