@@ -51,10 +51,6 @@ def test_points_stay_in_their_boxes(params):
     assert inside.sum() == 20 * len(sample.boxes)
     out = augment_sample_bev(sample, params.matrix())
     np.testing.assert_array_equal(points_in_boxes(out.points, out.boxes, margin=1e-4), inside)
-    # shrunk boxes still hold their points: the boxes did not grow to swallow them
-    shrunk = out.boxes.copy()
-    shrunk[:, 3:6] *= 1.0 - 1e-3
-    assert points_in_boxes(out.points, out.boxes * 1).sum() >= points_in_boxes(out.points, shrunk).sum()
 
 
 @pytest.mark.parametrize("params", _random_bev(1))

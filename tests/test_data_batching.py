@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from data_synthetic import IMAGE_H, IMAGE_W, make_sample
+from data_synthetic import make_sample
 
 from unilion.data.augment import AugmentConfig
 from unilion.data.augment_image import ImageAugConfig
 from unilion.data.collate import IMAGENET_MEAN, IMAGENET_STD, collate
-from unilion.data.dataset import DatasetItem, DrivingDataset, FrameRequest
+from unilion.data.dataset import DrivingDataset, FrameRequest
 from unilion.data.samplers import ClassBalancedSampler, SequenceBatchSampler, build_sequences
 
 SMALL = AugmentConfig(image=ImageAugConfig(final_size=(24, 40)))
