@@ -71,14 +71,16 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
 
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """bool [P, M]: point p (first 3 columns of ``points``, same frame) lies inside box m grown by ``margin`` m."""
-    p = np.asarray(points, dtype=np.float64)[:, None, :3]
-    b = np.asarray(boxes, dtype=np.float64)[None]
-    d = p - b[..., :3]
-    c, s = np.cos(b[..., 6]), np.sin(b[..., 6])
-    along = c * d[..., 0] + s * d[..., 1]
-    across = -s * d[..., 0] + c * d[..., 1]
-    return ((np.abs(along) <= b[..., 4] / 2 + margin) & (np.abs(across) <= b[..., 3] / 2 + margin)
-            & (np.abs(d[..., 2]) <= b[..., 5] / 2 + margin))
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    b = np.asarray(boxes, dtype=np.float64)
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    # box-local coordinates of every point as two [P, 2] @ [2, M] products
+    along = p[:, :2] @ np.stack([c, s]) - (c * b[:, 0] + s * b[:, 1])
+    across = p[:, :2] @ np.stack([-s, c]) - (-s * b[:, 0] + c * b[:, 1])
+    inside = np.abs(along) <= b[:, 4] / 2 + margin
+    inside &= np.abs(across) <= b[:, 3] / 2 + margin
+    inside &= np.abs(p[:, 2:3] - b[:, 2]) <= b[:, 5] / 2 + margin
+    return inside
 
 
 def transform_boxes(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
