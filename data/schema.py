@@ -102,7 +102,8 @@ class Sample:
         ego_future: float32 [6, 2] xy of the LiDAR origin at t + 0.5 s … t + 3 s in the key frame's LiDAR
             frame (cumulative; = displacement, since the origin is the LiDAR now).
         ego_future_mask: bool [6] step k exists (the scene has not ended).
-        command: int, 0 = right, 1 = left, 2 = straight (``COMMANDS``), from :func:`unilion.data.command.driving_command`.
+        command: int, 0 = right, 1 = left, 2 = straight (``COMMANDS``), from
+            :func:`unilion.data.command.driving_command`.
     """
 
     scene_id: str

@@ -74,6 +74,8 @@ def test_dataset_splits_and_cache(tmp_path) -> None:
     in_memory = ProceduralDataset(None, "train", num_scenes=2, config=CFG)
     assert train[4] == in_memory[4] and train[4].scene_id == train.scene_ids[1]
     assert val[0].scene_id == val.scene_ids[0]
+    assert np.array_equal(train.class_labels(4), in_memory[4].labels)
+    assert np.array_equal(in_memory.class_labels(4), in_memory[4].labels)
     assert sorted(os.listdir(tmp_path)) == sorted(["index.json", train.scene_ids[1], val.scene_ids[0]])
     with pytest.raises(IndexError):
         train[6]

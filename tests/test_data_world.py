@@ -17,7 +17,7 @@ from unilion.data.world.lidar import LidarConfig, render_sweep
 from unilion.data.world.materials import STYLE_PLAIN
 from unilion.data.world.poses import pose_matrix, rigid_inverse
 from unilion.data.world.prisms import Prisms
-from unilion.data.world.raycast import FACE_END, cast_fans
+from unilion.data.world.raycast import cast_fans
 from unilion.data.world.scene import SceneConfig, render_scene
 from unilion.data.world.town import Town
 

@@ -133,6 +133,16 @@ def read_sample(root: str | os.PathLike, scene_id: str, k: int, meta: dict | Non
     return sample
 
 
+def read_labels(root: str | os.PathLike, scene_id: str, k: int) -> np.ndarray:
+    """int64 [M] ``labels`` of cached frame ``k`` (reads only that array)."""
+    path = Path(root) / scene_id / f"{k:03d}.npz"
+    try:
+        with np.load(path) as z:
+            return z["labels"]
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise ValueError(f"{path}: unreadable frame file ({e})") from None
+
+
 def _read_frame(folder: Path, k: int) -> tuple[dict[str, np.ndarray], dict[int, Sweep]]:
     path = folder / f"{k:03d}.npz"
     try:

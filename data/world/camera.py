@@ -57,8 +57,8 @@ def camera_rig(config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
 def render_cameras(town: Town, prisms: Prisms, rgb: np.ndarray, style: np.ndarray, ego2global: np.ndarray,
                    intrinsics: np.ndarray, cam2ego: np.ndarray, config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     """Render all cameras. ``rgb`` [N, 3] colours the prisms, ``style`` [N] (``materials.STYLE_*``) adds
-    building windows or vehicle glass. Returns images uint8 [6, H, W, 3] and depth float32 [6, H, W] (camera z in metres, inf
-    where the ray meets nothing before the far plane)."""
+    building windows or vehicle glass. Returns images uint8 [6, H, W, 3] and depth float32 [6, H, W] (camera z in
+    metres, inf where the ray meets nothing before the far plane)."""
     w, h = config.width, config.height
     images = np.zeros((6, h, w, 3), np.uint8)
     depth = np.zeros((6, h, w), np.float32)

@@ -13,9 +13,11 @@ from .poses import rigid_inverse
 from .prisms import Prisms
 from .town import CARPARK, GRASS, ROAD, WALK, Town
 
-SURFACE_TO_OCC = np.array([OCC_CLASSES.index(n) for n in ("driveable_surface", "driveable_surface", "sidewalk",
-                                                          "terrain")], np.uint8)
-assert (ROAD, CARPARK, WALK, GRASS) == (0, 1, 2, 3)
+SURFACE_TO_OCC = np.zeros(4, np.uint8)
+"""Ground surface code → occupancy class of the ground layer."""
+for _code, _name in ((ROAD, "driveable_surface"), (CARPARK, "driveable_surface"), (WALK, "sidewalk"),
+                     (GRASS, "terrain")):
+    SURFACE_TO_OCC[_code] = OCC_CLASSES.index(_name)
 VISIBILITY_TOLERANCE = 0.3  # m of depth a voxel centre may lie behind the first surface and still count as seen
 
 

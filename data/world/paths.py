@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .town import CROSSING_GAP, CROSSING_WIDTH, LANE_WIDTH, WALKWAY, Town
+from .town import CROSSING_GAP, CROSSING_WIDTH, WALKWAY, Town
 
 DS = 0.1
 STRAIGHT, LEFT, RIGHT = 0, 1, 2
@@ -139,7 +139,7 @@ class PathBank:
 
     @staticmethod
     def build(polylines: list[np.ndarray], cruise: np.ndarray) -> PathBank:
-        """Resample ``polylines`` (each [n ≥ 1, 2]) and derive speed limits from curvature, capped at ``cruise`` [A]."""
+        """Resample ``polylines`` (each [n ≥ 1, 2]); speed limits from curvature, capped at ``cruise`` [A]."""
         xy, yaw, vmax, offset = [], [], [], [0]
         for line, v_cruise in zip(polylines, cruise):
             p, h = resample_polyline(line)

@@ -83,7 +83,8 @@ def render_scene(seed: int, config: SceneConfig = SceneConfig()) -> RenderedScen
     ego = plan_ego(town, _rng(seed, 3), horizon)
     route_pts, route_yaw = resample_polyline(ego.route)
     travelled = route_pts[: int(ego.cruise * horizon / DS) + 1: 50]
-    ego_start = Prisms(center=route_pts[:1] + EGO_CENTER_AHEAD * np.array([[np.cos(route_yaw[0]), np.sin(route_yaw[0])]]),
+    heading = np.array([[np.cos(route_yaw[0]), np.sin(route_yaw[0])]])
+    ego_start = Prisms(center=route_pts[:1] + EGO_CENTER_AHEAD * heading,
                        half=np.array([[EGO_SIZE[1] / 2, EGO_SIZE[0] / 2]]), yaw=route_yaw[:1],
                        z0=np.zeros(1), z1=np.array([EGO_SIZE[2]]), kind=np.zeros(1, np.int64))
     agents = spawn_agents(town, _rng(seed, 2), travelled, horizon, config.agents, ego_start)

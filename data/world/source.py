@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import os
 
+import numpy as np
+
 from ..schema import Sample
 from . import cache
 from .scene import RenderedScene, SceneConfig, render_scene, scene_id_of
@@ -47,6 +49,15 @@ class ProceduralDataset:
         if self.root is None:
             return self._rendered(scene_index).sample(k)
         return cache.read_sample(self.root, scene_id, k, self._cached_meta(scene_index))
+
+    def class_labels(self, i: int) -> np.ndarray:
+        """int64 [M] detection labels of item ``i`` without assembling its points or reading its images."""
+        scene_id, k = self.locate(i)
+        scene_index = i // self.config.num_frames
+        if self.root is None:
+            return self._rendered(scene_index).frames[k].labels
+        self._cached_meta(scene_index)
+        return cache.read_labels(self.root, scene_id, k)
 
     def prepare(self) -> None:
         """Render and cache every scene not cached yet (needs ``root``)."""
