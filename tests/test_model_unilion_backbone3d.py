@@ -100,14 +100,17 @@ def test_same_seed_same_output_in_training_mode():
 
 
 def test_padding_invariance_a_sample_does_not_depend_on_the_rest_of_the_batch():
-    model = tiny(seed=5).eval()
+    # float64: in float32 GEMMs over different row counts round differently, and deep stacks of LayerNorms
+    # amplify that to ~1e-4; in float64 a leak between samples cannot hide under the tolerance.
+    model = tiny(seed=5).eval().double()
     both = scene([300, 220], seed=2)
+    both = both.replace(features=both.features.double())
     alone = model(sample(both, 1))
     # the same sample as sample 1 of a batch behind another sample
     batched = model(concat(sample(both, 0, batch_size=2, new_index=0), sample(both, 1, batch_size=2, new_index=1)))
     mask = batched.coords[:, 0] == 1
     assert torch.equal(batched.coords[mask][:, 1:], alone.coords[:, 1:])
-    torch.testing.assert_close(batched.features[mask], alone.features, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(batched.features[mask], alone.features, atol=1e-10, rtol=1e-10)
 
 
 def test_configuration():
