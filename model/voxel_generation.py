@@ -32,7 +32,8 @@ def select_top_voxels(voxels: SparseVoxels, ratio: float) -> torch.Tensor:
     device = voxels.device
     if n == 0 or ratio == 0.0:
         return torch.empty(0, dtype=torch.long, device=device)
-    score = voxels.features.detach().float().mean(1)
+    features = voxels.features.detach()
+    score = (features.float() if features.element_size() < 4 else features).mean(1)  # half types: in float32
     batch = voxels.coords[:, 0].long()
     # Three stable sorts give the order (batch asc, score desc, key asc).
     order = torch.argsort(voxels.keys(), stable=True)
