@@ -10,7 +10,6 @@ python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tm
 export PYTHONPATH=/tmp/proj:$PYTHONPATH
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 steps=${STEPS:-tests ops scan mixer subm lift}
-has() { [[ " $steps " == *" $1 "* ]]; }
 step() {  # step NAME TIMEOUT_S COMMAND...: run with a time limit, log to $OUT/NAME.log
   local name=$1 limit=$2
   shift 2
@@ -19,15 +18,20 @@ step() {  # step NAME TIMEOUT_S COMMAND...: run with a time limit, log to $OUT/N
   echo "rc=$?" >> "$OUT/$name.log"
   tail -n 30 "$OUT/$name.log"
 }
-has tests && step tests ${TESTS_TIMEOUT:-400} python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-}
 scan_backends=${SCAN_BACKENDS:-warp taichi reference}
-has scan && step scan 240 bash -c "python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 \
-  --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 &&
-  python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 \
-  --backends $scan_backends --repeat 7 --warmup 2"
-has ops && step ops 100 python3 bench/gpu.py --out "$OUT/ops.json"
-has mixer && step mixer 150 python3 bench/bench_mamba_mixer.py --device cuda
-has subm && step subm 240 bash -c 'for d in float32 float16; do python3 bench/bench_subm_conv.py --device cuda \
-  --no-idle-wait --keep 0.35 --dtype $d; done'
-has lift && step lift 120 python3 bench/bench_camera_lift.py --device cuda
+for name in $steps; do  # in the order given
+  case $name in
+    tests) step tests "${TESTS_TIMEOUT:-400}" python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-} ;;
+    scan) step scan 240 bash -c "python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 \
+      --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 &&
+      python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 \
+      --backends $scan_backends --repeat 7 --warmup 2" ;;
+    ops) step ops 100 python3 bench/gpu.py --out "$OUT/ops.json" ;;
+    mixer) step mixer 150 python3 bench/bench_mamba_mixer.py --device cuda ${MIXER_ARGS:-} ;;
+    subm) step subm 240 bash -c "for d in float32 float16; do python3 bench/bench_subm_conv.py --device cuda \
+      --no-idle-wait --keep 0.35 --dtype \$d ${SUBM_ARGS:-}; done" ;;
+    lift) step lift 120 python3 bench/bench_camera_lift.py --device cuda ${LIFT_ARGS:-} ;;
+    *) echo "unknown step $name" ;;
+  esac
+done
 exit 0
