@@ -63,7 +63,20 @@ class ImageBackbone(nn.Module):
             del body.fc, body.avgpool  # the classifier is not used (a checkpoint's fc.* is ignored on load)
             self.body = body
         if weights is not None:
-            load_backbone_weights(self.body, weights)
+            self.load_weights(weights)
+
+    def load_weights(self, path: str | Path) -> list[str]:
+        """Load a local checkpoint; returns its unused keys. torchvision names (optionally under a prefix such as
+        ``backbone.``) fill ``self.body``; for Swin-T an mmdet / BEVFusion ``SwinTransformer`` checkpoint
+        (``patch_embed.projection``, ``stages.*``, ``norm1..3``) is converted and fills the output norms too."""
+        if self.name == "swin_t":
+            state = read_state_dict(path)
+            prefix = next((p for p in _PREFIXES if f"{p}patch_embed.projection.weight" in state), None)
+            if prefix is not None:
+                converted, unused = swin_from_mmdet(state, prefix)
+                _load_exact(self, converted, Path(path).name, optional=("relative_position_index",))
+                return unused
+        return load_backbone_weights(self.body, path)
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         if images.dim() != 4 or images.shape[1] != 3:
@@ -121,11 +134,76 @@ def load_backbone_weights(body: nn.Module, path: str | Path) -> list[str]:
     if missing:
         raise ValueError(f"weights: {Path(path).name} lacks {len(missing)} of the backbone's {len(expected)} tensors "
                          f"(e.g. {', '.join(missing[:3])}); expected torchvision parameter names")
-    picked = {key: state[prefix + key] for key in expected}
-    wrong = [f"{k} {tuple(v.shape)} != {tuple(expected[k].shape)}" for k, v in picked.items()
-             if v.shape != expected[k].shape]
-    if wrong:
-        raise ValueError(f"weights: shape mismatch in {Path(path).name}: {'; '.join(wrong[:3])}")
-    body.load_state_dict(picked, strict=True)
+    _load_exact(body, {key: state[prefix + key] for key in expected}, Path(path).name)
     used = {prefix + key for key in expected}
     return sorted(key for key in state if key not in used)
+
+
+def _load_exact(module: nn.Module, state: Mapping[str, torch.Tensor], source: str,
+                optional: tuple[str, ...] = ()) -> None:
+    """Copy ``state`` into ``module``: every tensor of the module (but those whose name ends with one of
+    ``optional``) must be there with its shape; extra keys are an error too."""
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state and not k.endswith(optional)]
+    extra = [k for k in state if k not in expected]
+    if missing or extra:
+        raise ValueError(f"weights: {source} does not match the backbone: missing {missing[:3]}, unexpected "
+                         f"{extra[:3]}")
+    wrong = [f"{k} {tuple(v.shape)} != {tuple(expected[k].shape)}" for k, v in state.items()
+             if v.shape != expected[k].shape]
+    if wrong:
+        raise ValueError(f"weights: shape mismatch in {source}: {'; '.join(wrong[:3])}")
+    module.load_state_dict(state, strict=False)
+
+
+def _unfold_to_slices(x: torch.Tensor) -> torch.Tensor:
+    """Reorder the 4C input axis (last) of a patch-merging tensor from mmdet's ``nn.Unfold`` layout (channel
+    major: c * 4 + 2 * dy + dx) to the original / torchvision one (offset major: k * C + c with k = 0: (0, 0),
+    1: (dy 1, dx 0), 2: (0, 1), 3: (1, 1))."""
+    lead, width = x.shape[:-1], x.shape[-1]
+    x = x.reshape(*lead, width // 4, 4)[..., [0, 2, 1, 3]]  # (dy, dx) order -> torchvision's k order
+    return x.transpose(-1, -2).reshape(*lead, width)
+
+
+def swin_from_mmdet(state: Mapping[str, torch.Tensor], prefix: str = "") -> tuple[dict[str, torch.Tensor], list[str]]:
+    """mmdet ``SwinTransformer`` (BEVFusion's Swin-T) keys under ``prefix`` -> ``ImageBackbone('swin_t')`` keys.
+
+    patch_embed.projection / .norm -> body.features.0.0 / .0.2; stages.i.blocks.j.{norm1, attn.w_msa.{qkv, proj,
+    relative_position_bias_table}, norm2, ffn.layers.0.0, ffn.layers.1} -> body.features.(2i+1).j.{norm1, attn.*,
+    norm2, mlp.0, mlp.3}; stages.i.downsample.{reduction, norm} -> body.features.(2i+2).* (unfold order undone);
+    norm1, norm2, norm3 -> out_norms.0, out_norms.1, body.norm. Returns (converted, unused checkpoint keys);
+    relative_position_index buffers are skipped (the module computes its own)."""
+    converted: dict[str, torch.Tensor] = {}
+    unused: list[str] = []
+    block_names = {"norm1": "norm1", "norm2": "norm2", "attn.w_msa.qkv": "attn.qkv", "attn.w_msa.proj": "attn.proj",
+                   "ffn.layers.0.0": "mlp.0", "ffn.layers.1": "mlp.3"}
+    out_norms = {"norm1": "out_norms.0", "norm2": "out_norms.1", "norm3": "body.norm"}
+    for full_key, value in state.items():
+        if not full_key.startswith(prefix):
+            unused.append(full_key)
+            continue
+        key = full_key[len(prefix):]
+        parts = key.split(".")
+        new: str | None = None
+        if key.startswith("patch_embed.projection."):
+            new = "body.features.0.0." + parts[-1]
+        elif key.startswith("patch_embed.norm."):
+            new = "body.features.0.2." + parts[-1]
+        elif parts[0] == "stages" and len(parts) > 3 and parts[2] == "blocks":
+            name, block = ".".join(parts[4:-1]), f"body.features.{2 * int(parts[1]) + 1}.{parts[3]}"
+            if name in block_names:
+                new = f"{block}.{block_names[name]}.{parts[-1]}"
+            elif key.endswith("attn.w_msa.relative_position_bias_table"):
+                new = f"{block}.attn.relative_position_bias_table"
+            elif key.endswith("relative_position_index"):
+                continue
+        elif parts[0] == "stages" and len(parts) == 5 and parts[2] == "downsample" and parts[3] in ("reduction", "norm"):
+            new = f"body.features.{2 * int(parts[1]) + 2}.{parts[3]}.{parts[4]}"
+            value = _unfold_to_slices(value)
+        elif len(parts) == 2 and parts[0] in out_norms:
+            new = f"{out_norms[parts[0]]}.{parts[1]}"
+        if new is None:
+            unused.append(full_key)
+        else:
+            converted[new] = value
+    return converted, unused

@@ -14,7 +14,7 @@ from unilion.model.camera_encoder import CameraEncoder
 from unilion.model.config import load_config
 from unilion.model.depth_net import depth_loss, depth_targets
 from unilion.model.fpn import GeneralizedLSSFPN
-from unilion.model.image_backbone import STAGE_CHANNELS, ImageBackbone, load_backbone_weights
+from unilion.model.image_backbone import STAGE_CHANNELS, ImageBackbone, load_backbone_weights, swin_from_mmdet
 
 H, W = 64, 176  # test images (the tiny config's are 128 x 352)
 TINY = load_config("tiny", {"camera": {"image_size": [H, W], "num_cameras": 2}})
@@ -260,6 +260,70 @@ def test_weights_from_safetensors(tmp_path):
     safetensors.save_file({k: v.contiguous() for k, v in source.body.state_dict().items()}, str(path))
     loaded = ImageBackbone("resnet18", path)
     assert torch.equal(loaded.body.layer4[1].conv2.weight, source.body.layer4[1].conv2.weight)
+
+
+def _to_unfold_order(x: torch.Tensor) -> torch.Tensor:
+    """torchvision's (offset-major) patch-merging input axis -> mmdet's nn.Unfold (channel-major) one."""
+    lead, width = x.shape[:-1], x.shape[-1]
+    return x.reshape(*lead, 4, width // 4)[..., [0, 2, 1, 3], :].transpose(-1, -2).reshape(*lead, width)
+
+
+def test_swin_patch_merging_from_mmdet_layout():
+    """mmdet merges patches with nn.Unfold (channel-major); the converted weights must give torchvision's
+    PatchMerging the same output."""
+    import torchvision
+
+    g = torch.Generator().manual_seed(0)
+    channels = 8
+    weight = torch.randn(2 * channels, 4 * channels, generator=g)
+    gamma, beta = torch.randn(4 * channels, generator=g), torch.randn(4 * channels, generator=g)
+    x = torch.randn(2, 6, 10, channels, generator=g)  # NHWC
+    unfolded = torch.nn.functional.unfold(x.permute(0, 3, 1, 2), kernel_size=2, stride=2).transpose(1, 2)
+    ref = torch.nn.functional.layer_norm(unfolded, (4 * channels,), gamma, beta) @ weight.T
+    state = {"stages.0.downsample.reduction.weight": weight, "stages.0.downsample.norm.weight": gamma,
+             "stages.0.downsample.norm.bias": beta}
+    converted, unused = swin_from_mmdet(state)
+    assert not unused
+    merging = torchvision.models.swin_transformer.PatchMerging(channels)
+    merging.load_state_dict({k.removeprefix("body.features.2."): v for k, v in converted.items()})
+    with torch.no_grad():
+        torch.testing.assert_close(merging(x).reshape(2, -1, 2 * channels), ref)
+
+
+def test_swin_weights_from_an_mmdet_checkpoint(tmp_path):
+    torch.manual_seed(3)
+    source = ImageBackbone("swin_t")
+    with torch.no_grad():
+        for p in source.parameters():
+            p.normal_()
+    mm: dict[str, torch.Tensor] = {}
+    for key, value in source.state_dict().items():
+        parts = key.split(".")
+        if key.startswith("out_norms."):
+            mm[f"norm{int(parts[1]) + 1}.{parts[2]}"] = value
+        elif key.startswith("body.norm."):
+            mm[f"norm3.{parts[2]}"] = value
+        elif key.startswith("body.features.0."):
+            mm[f"patch_embed.{'projection' if parts[3] == '0' else 'norm'}.{parts[4]}"] = value
+        elif int(parts[2]) % 2 == 0:  # patch merging
+            mm[f"stages.{int(parts[2]) // 2 - 1}.downsample.{parts[3]}.{parts[4]}"] = _to_unfold_order(value)
+        else:
+            inner = ".".join(parts[4:-1])
+            inner = {"attn.qkv": "attn.w_msa.qkv", "attn.proj": "attn.w_msa.proj", "mlp.0": "ffn.layers.0.0",
+                     "mlp.3": "ffn.layers.1", "attn": "attn.w_msa"}.get(inner, inner)
+            mm[f"stages.{(int(parts[2]) - 1) // 2}.blocks.{parts[3]}.{inner}.{parts[-1]}"] = value
+    mm["backbone_extra.head.weight"] = torch.zeros(1)
+    path = tmp_path / "swint-mmdet.pth"
+    torch.save({"state_dict": {f"backbone.{k}": v for k, v in mm.items()}}, path)
+    loaded = ImageBackbone("swin_t")
+    assert loaded.load_weights(path) == ["backbone.backbone_extra.head.weight"]
+    for (name, a), b in zip(source.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(a, b), name
+    # a torchvision-named Swin checkpoint fills the body (its out norms for stages 2, 3 stay as they were)
+    tv = tmp_path / "swint-tv.pth"
+    torch.save(source.body.state_dict(), tv)
+    fresh = ImageBackbone("swin_t", tv)
+    assert torch.equal(fresh.body.features[5][3].attn.qkv.weight, source.body.features[5][3].attn.qkv.weight)
 
 
 def test_no_network_access(monkeypatch):
