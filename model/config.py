@@ -35,7 +35,6 @@ __all__ = [
 
 IMAGE_BACKBONES = ("resnet18", "resnet34", "resnet50", "swin_t")
 NORMS = ("batch", "layer")
-OPERATORS = ("mamba",)  # the pluggable linear group RNN operator (RWKV later)
 
 
 class ConfigError(ValueError):
@@ -168,7 +167,8 @@ class Backbone3DConfig:
     voxel_generation: VoxelGenerationConfig = field(default_factory=VoxelGenerationConfig)
 
     def __post_init__(self) -> None:
-        _choice("backbone3d.operator", self.operator, OPERATORS)
+        if not self.operator:  # a name in the 3D backbone's operator registry ("mamba"; RWKV later)
+            raise ConfigError("backbone3d.operator: expected an operator name, got ''")
         _positive("backbone3d.num_blocks", self.num_blocks)
         for name in ("windows", "group_sizes"):
             if len(getattr(self, name)) != self.num_blocks:
