@@ -1,0 +1,248 @@
+"""The whole UniLION backbone (``tiny`` config, 64x176 images) on procedural-world frames, on the CPU: forward and
+backward for L, LT, LC, LCT with one set of weights, gradients per module, an empty sample, the temporal memory
+inside the assembly (use, resets), camera voxels inside the camera frusta, output shape, seeded determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from unilion.data.augment import AugmentConfig
+from unilion.data.augment_image import ImageAugConfig
+from unilion.data.collate import Batch, collate
+from unilion.data.dataset import DatasetItem, DrivingDataset
+from unilion.data.world import ProceduralDataset, SceneConfig
+from unilion.data.world.camera import CameraConfig
+from unilion.data.world.lidar import LidarConfig
+from unilion.model.config import load_config
+from unilion.model.unilion_backbone import INPUT_SETS, UniLIONBackbone, normalize_inputs
+from unilion_model_cases import one_thread
+
+IMAGE_SIZE = (64, 176)
+OVERRIDES = {"camera": {"image_size": list(IMAGE_SIZE)}}
+# A sparse LiDAR (180 firings per revolution, no past sweeps: ~2k voxels) and small renders keep this fast.
+WORLD = SceneConfig(num_frames=4, num_sweeps=0, lidar=LidarConfig(azimuth_steps=180), camera=CameraConfig(176, 96))
+MODULES = ("lidar", "camera", "temporal", "backbone3d", "bev")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    with one_thread():
+        yield
+
+
+def build(seed: int = 0, **overrides) -> UniLIONBackbone:
+    torch.manual_seed(seed)
+    return UniLIONBackbone.from_config("tiny", {**OVERRIDES, **overrides})
+
+
+@pytest.fixture(scope="module")
+def model() -> UniLIONBackbone:
+    return build()
+
+
+@pytest.fixture(scope="module")
+def items() -> dict[str, list[DatasetItem]]:
+    """Dataset items (test-time augmentation: images resized / cropped to 64x176) of two scenes."""
+    aug = AugmentConfig(train=False, image=ImageAugConfig(final_size=IMAGE_SIZE))
+    first = DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=1, config=WORLD), aug)
+    other = DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=2,
+                                             config=dataclasses.replace(WORLD, num_frames=1)), aug)
+    return {"a": [first[i] for i in range(WORLD.num_frames)], "b": [other[0]]}
+
+
+def without_points(item: DatasetItem) -> DatasetItem:
+    sample = dataclasses.replace(item.frame.sample, points=item.frame.sample.points[:0])
+    return dataclasses.replace(item, frame=dataclasses.replace(item.frame, sample=sample))
+
+
+def grads_by_module(model: UniLIONBackbone) -> dict[str, str]:
+    """Per top-level module: "none" (no parameter got a gradient), "zero" (all got zeros), "all" (every parameter
+    got a non-zero gradient) or "partial"."""
+    out = {}
+    for name in MODULES:
+        states = {"none" if p.grad is None else "zero" if not p.grad.any() else "all"
+                  for p in getattr(model, name).parameters()}
+        out[name] = states.pop() if len(states) == 1 else "partial"
+    return out
+
+
+def test_input_sets_forward_backward_with_shared_weights(model, items):
+    """One model runs L, LT, LC, LCT; every module that takes part gets a gradient in every parameter; the
+    camera encoder gets none without C and the temporal Linear none without T (zero on a frame without memory)."""
+    frames = [collate([it]) for it in items["a"][:2]]
+    model.train()
+    weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "tracked" not in k}
+    for inputs in INPUT_SETS:
+        model.reset_memory()
+        for k, batch in enumerate(frames):
+            model.zero_grad(set_to_none=True)
+            out = model(batch, inputs)
+            assert out.inputs == inputs
+            assert out.bev.shape == (1, model.out_channels, *model.bev_shape)
+            assert torch.isfinite(out.bev).all()
+            assert (out.counts["camera"] > 0) == ("C" in inputs) and out.counts["lidar"] > 0
+            assert (out.counts["temporal"] > 0) == ("T" in inputs and k == 1)
+            assert out.temporal_used.tolist() == [("T" in inputs and k == 1)]
+            assert (out.depth_loss is not None) == ("C" in inputs)
+            loss = out.bev.square().mean() + (out.depth_loss if out.depth_loss is not None else 0.0)
+            loss.backward()
+            grads = grads_by_module(model)
+            assert grads["lidar"] == grads["backbone3d"] == grads["bev"] == "all", (inputs, k, grads)
+            assert grads["camera"] == ("all" if "C" in inputs else "none"), (inputs, k, grads)
+            assert grads["temporal"] == ("none" if "T" not in inputs else "all" if k == 1 else "zero"), (inputs, k)
+    model.zero_grad(set_to_none=True)
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
+
+
+def test_output_shape_matches_config(model, items):
+    config = load_config("tiny", OVERRIDES)
+    assert model.out_channels == config.bev.out_channels == 96 and model.bev_shape == config.bev_shape == (64, 64)
+    model.eval()
+    with torch.no_grad():
+        out = model(collate([items["a"][0]]), "L")
+    assert out.bev.shape == (1, config.bev.out_channels, *config.bev_shape)
+    assert out.voxels.spatial_shape == (config.output_z, *config.grid.spatial_shape[1:]) == (2, 128, 128)
+    assert out.voxels.num_channels == config.dim
+
+
+def test_batch_with_an_empty_sample(model, items):
+    """Slot 1 has no LiDAR points: L gives it no voxels at all, LC / LCT camera (and temporal) voxels only;
+    forward and backward run, and its memory slot stores what it had."""
+    a = items["a"]
+    first, second = (collate([a[k], without_points(a[k])]) for k in (0, 1))
+    assert int((second.points[:, 0] == 1).sum()) == 0
+    model.train()
+    model.reset_memory()
+    with torch.no_grad():
+        model(first, "LCT")
+    stored_camera_only = model.temporal.slot(1).world_xyz.shape[0]
+    assert stored_camera_only > 0
+    out = model(second, "LCT")
+    out.bev.square().mean().backward()
+    assert out.bev.shape[0] == 2 and torch.isfinite(out.bev).all()
+    assert out.temporal_used.tolist() == [True, True]
+    lidar = model.encode_lidar(second).coords
+    assert int((lidar[:, 0] == 1).sum()) == 0 and int((lidar[:, 0] == 0).sum()) > 0
+    assert int((out.voxels.coords[:, 0] == 1).sum()) > 0  # camera + temporal voxels of slot 1
+    assert all(p.grad is not None for p in model.parameters())
+
+    model.zero_grad(set_to_none=True)
+    out = model(second, "L")
+    out.bev.square().mean().backward()
+    assert torch.isfinite(out.bev).all() and int((out.voxels.coords[:, 0] == 1).sum()) == 0
+    model.zero_grad(set_to_none=True)
+
+
+def test_temporal_memory_is_used_and_resets(model, items):
+    a, b = items["a"], items["b"]
+    model.eval()
+    model.reset_memory()
+    with torch.no_grad():
+        out0 = model(collate([a[0]]), "LT")
+        assert out0.temporal_used.tolist() == [False] and out0.counts["temporal"] == 0
+        stored = model.temporal.slot(0)
+        assert stored.world_xyz.shape[0] == out0.counts["merged"]  # the merged input is stored
+        assert not stored.features.requires_grad
+
+        out1 = model(collate([a[1]]), "LT")
+        assert out1.temporal_used.tolist() == [True]
+        assert 0.5 * out0.counts["merged"] < out1.counts["temporal"] <= out0.counts["merged"]
+        assert out1.counts["merged"] < out1.counts["lidar"] + out1.counts["temporal"]  # aligned sites coincide
+        plain = model(collate([a[1]]), "L")  # L neither reads nor writes the memory
+        assert model.temporal.slot(0).timestamp == int(a[1].frame.sample.timestamp)
+        assert not torch.allclose(plain.bev, out1.bev)
+
+        assert model(collate([b[0]]), "LT").temporal_used.tolist() == [False]  # a new scene in the slot
+        assert model(collate([a[2]]), "LT").temporal_used.tolist() == [False]  # and back: reset again
+        late = collate([a[3]])
+        late.timestamp = late.timestamp + 2_500_000  # 3 s after frame 2
+        out = model(late, "LT")
+        assert out.temporal_used.tolist() == [False] and out.counts["temporal"] == 0
+        model.reset_memory()
+        assert model.temporal.slot(0) is None
+
+
+def camera_hits(batch: Batch, centres: torch.Tensor, depth_range: tuple[float, float], radius: float) -> torch.Tensor:
+    """bool (N, 6): voxel centre (augmented LiDAR frame, float64 [N, 3], sample 0) inside camera k's frustum of
+    ``batch``, give or take a voxel of ``radius`` m and one feature cell (8 px)."""
+    h, w = batch.images.shape[-2:]
+    lidar = centres @ torch.linalg.inv(batch.bda[0])[:3, :3].T + torch.linalg.inv(batch.bda[0])[:3, 3]
+    hits = []
+    for k in range(batch.cam2lidar.shape[1]):
+        lidar2cam = torch.linalg.inv(batch.cam2lidar[0, k])
+        cam = lidar @ lidar2cam[:3, :3].T + lidar2cam[:3, 3]
+        depth = cam[:, 2]
+        pix = cam @ batch.cam_intrinsics[0, k].T
+        uv1 = torch.cat([pix[:, :2] / depth.clamp(min=1e-3)[:, None], torch.ones_like(depth)[:, None]], 1)
+        uv = uv1 @ batch.img_aug_rot[0, k].T + batch.img_aug_trans[0, k]
+        scale = float(torch.linalg.matrix_norm(batch.img_aug_rot[0, k, :2, :2], 2))
+        focal = float(batch.cam_intrinsics[0, k, 0, 0])
+        margin = scale * focal * radius / (depth - radius).clamp(min=0.1) + 8.0
+        inside = ((depth > depth_range[0] - radius) & (depth < depth_range[1] + radius)
+                  & (uv[:, 0] > -margin) & (uv[:, 0] < w + margin) & (uv[:, 1] > -margin) & (uv[:, 1] < h + margin))
+        hits.append(inside)
+    return torch.stack(hits, 1)
+
+
+@pytest.fixture(scope="module")
+def augmented_item() -> DatasetItem:
+    """Frame 1 of scene "a" with train-time augmentation: BEV rotation / scale / flip (bda) and per-camera image
+    resize / crop / flip / rotation."""
+    aug = AugmentConfig(train=True, image=ImageAugConfig(final_size=IMAGE_SIZE))
+    return DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=1, config=WORLD), aug, seed=5)[1]
+
+
+@pytest.mark.parametrize("augmented", [False, True])
+def test_camera_branch_contributes_voxels_where_the_cameras_see(model, items, augmented_item, augmented):
+    batch = collate([augmented_item if augmented else items["a"][1]])
+    if augmented:
+        assert not torch.allclose(batch.bda[0], torch.eye(4, dtype=torch.float64))
+    model.eval()
+    with torch.no_grad():
+        out = model(batch, "LC")
+        lidar_only = model(batch, "L")
+    cam = out.camera.voxels
+    assert cam.num_voxels > 0 and out.counts["merged"] > out.counts["lidar"]
+    assert not torch.allclose(out.bev, lidar_only.bev)
+    centres = model.temporal.voxel_centres(cam.coords)
+    size = torch.tensor(model.config.grid.voxel_size, dtype=torch.float64)
+    radius = float(size.norm()) / 2
+    start, stop, _ = model.config.camera.depth_bins
+    hits = camera_hits(batch, centres, (start, stop), radius)
+    assert hits.any(1).all(), f"{int((~hits.any(1)).sum())} camera voxels outside every camera"
+    assert hits.sum(0).min() > 0  # every camera lifts something
+    # the LiDAR voxels are not confined so: the check can fail (e.g. points above every camera's view)
+    lidar_hits = camera_hits(batch, model.temporal.voxel_centres(model.encode_lidar(batch).coords), (start, stop),
+                             radius)
+    assert not lidar_hits.any(1).all()
+
+
+def test_same_seed_same_output(items):
+    batch = collate([items["a"][1]])
+    first, second = build(seed=3), build(seed=3)
+    assert all(torch.equal(v, second.state_dict()[k]) for k, v in first.state_dict().items())
+    outs = []
+    for m in (first, second):
+        m.train()
+        torch.manual_seed(11)  # drop path
+        outs.append(m(batch, "LC").bev)
+    assert torch.equal(outs[0], outs[1])
+    other = build(seed=4)
+    assert not torch.equal(other.state_dict()["lidar.pfn_layers.0.linear.weight"],
+                           first.state_dict()["lidar.pfn_layers.0.linear.weight"])
+
+
+def test_input_set_names_and_missing_branches():
+    assert normalize_inputs("cl") == "LC" and normalize_inputs("TCL") == "LCT"
+    for bad in ("", "C", "LX", "LL", "T"):
+        with pytest.raises(ValueError):
+            normalize_inputs(bad)
+    lidar_only = build(camera={"enabled": False}, temporal={"enabled": False})
+    assert lidar_only.camera is None and lidar_only.temporal is None and lidar_only.default_inputs == "L"
+    for inputs in ("LC", "LT"):
+        with pytest.raises(ValueError, match="enabled = false"):
+            lidar_only.check_inputs(inputs)
+    assert lidar_only.out_channels == 96
