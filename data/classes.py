@@ -26,6 +26,16 @@ NUSCENES_CATEGORY_TO_CLASS: dict[str, str] = {
 }
 """nuScenes annotation category → detection class (mmdet3d's NameMapping); other categories are ignored."""
 
+NUSCENES_IGNORED_CATEGORIES: frozenset[str] = frozenset({
+    "animal", "human.pedestrian.personal_mobility", "human.pedestrian.stroller", "human.pedestrian.wheelchair",
+    "movable_object.debris", "movable_object.pushable_pullable", "static_object.bicycle_rack",
+    "vehicle.emergency.ambulance", "vehicle.emergency.police",
+    # lidarseg-only categories (v1.0 with nuScenes-lidarseg / panoptic)
+    "noise", "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
+    "static.other", "static.vegetation", "vehicle.ego",
+})
+"""The other nuScenes categories: known, not detected. A category in neither table is bad data."""
+
 MAP_CLASSES: tuple[str, ...] = (
     "drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider",
 )

@@ -20,12 +20,21 @@ What is read, and whose recipe it follows:
   road_divider ∪ lane_divider).
 - Occupancy (when ``<occ_root>/<scene name>/<sample token>/labels.npz`` exists): Occ3D-nuScenes
   ``semantics`` and ``mask_camera``.
+
+Bad data raises :class:`NuScenesDataError` (a :class:`~unilion.data.errors.SampleDataError`) naming the file
+and the sample token: a LiDAR file that is missing, truncated (not whole rows of 5 float32) or corrupt
+(non-finite or implausible coordinates), a missing or unreadable image, a NaN / Inf pose, calibration or
+annotation, an annotation category that is in neither ``NUSCENES_CATEGORY_TO_CLASS`` nor
+``NUSCENES_IGNORED_CATEGORIES``, unreadable Occ3D labels. ``DrivingDataset(on_error="skip")`` skips such
+samples. A LiDAR file with no points is valid data.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,8 +42,10 @@ from pathlib import Path
 import numpy as np
 
 from .boxes import wrap_angle
-from .classes import CAMERA_NAMES, DETECTION_CLASSES, MAP_CLASSES, NUSCENES_CATEGORY_TO_CLASS
+from .classes import (CAMERA_NAMES, DETECTION_CLASSES, MAP_CLASSES, NUSCENES_CATEGORY_TO_CLASS,
+                      NUSCENES_IGNORED_CATEGORIES)
 from .command import driving_command
+from .errors import SampleDataError
 from .grids import MAP_GRID, OCC_GRID
 from .schema import FUTURE_STEPS, MAX_SWEEPS, Sample
 
@@ -46,9 +57,11 @@ MAP_LAYERS["divider"] = ("road_divider", "lane_divider")
 
 REMOVE_CLOSE_M = 1.0
 """Sweep points with |x| and |y| both below this (their own sensor frame) are dropped (mmdet3d)."""
+MAX_ABS_COORD_M = 1000.0
+"""A LiDAR file with a coordinate beyond this (its own sensor frame) is corrupt (the sensor reaches ~100 m)."""
 
 
-class NuScenesDataError(ValueError):
+class NuScenesDataError(SampleDataError):
     """Bad nuScenes data; the message names the file and the sample token."""
 
 
@@ -84,11 +97,17 @@ def load_lidar_file(path: str | os.PathLike, sample_token: str) -> np.ndarray:
     try:
         raw = np.fromfile(path, dtype=np.float32)
     except OSError as e:
-        raise NuScenesDataError(f"{path}: cannot read LiDAR file of sample {sample_token}: {e}") from e
-    if raw.size % 5:
+        raise NuScenesDataError(f"{path}: cannot read LiDAR file of sample {sample_token}: {e}",
+                                path, sample_token) from e
+    if raw.size % 5 or os.path.getsize(path) % 4:
         raise NuScenesDataError(f"{path}: truncated LiDAR file of sample {sample_token} "
-                                f"({raw.size} floats, not a multiple of 5)")
-    return raw.reshape(-1, 5)
+                                f"({os.path.getsize(path)} bytes, not whole rows of 5 float32)", path, sample_token)
+    points = raw.reshape(-1, 5)
+    xyz = points[:, :3]
+    if not (np.isfinite(points).all() and (np.abs(xyz) <= MAX_ABS_COORD_M).all()):
+        raise NuScenesDataError(f"{path}: corrupt LiDAR file of sample {sample_token} (non-finite values or "
+                                f"coordinates beyond {MAX_ABS_COORD_M:g} m)", path, sample_token)
+    return points
 
 
 class NuScenesSource:
@@ -170,11 +189,10 @@ class NuScenesSource:
         info = self._infos[index % len(self)]
         rec = nusc.get("sample", token)
         lidar_sd = nusc.get("sample_data", rec["data"]["LIDAR_TOP"])
-        lidar2ego = self._calib(lidar_sd)
-        ego2global = self._ego(lidar_sd)
+        lidar2ego = self._calib(lidar_sd, token)
+        ego2global = self._ego(lidar_sd, token)
         lidar2global = ego2global @ lidar2ego
         global2lidar = np.linalg.inv(lidar2global)
-        _check_finite(token, lidar2ego=lidar2ego, ego2global=ego2global)
 
         points = self._points(lidar_sd, global2lidar, token)
         images, intrinsics, cam2ego, cam_ego2global, cam_ts = self._cameras(rec, token)
@@ -193,13 +211,24 @@ class NuScenesSource:
             command=driving_command(ego_future, ego_mask),
         )
 
-    def _calib(self, sd: dict) -> np.ndarray:
-        cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        return pose_matrix(cs["translation"], cs["rotation"])
+    def _table(self, name: str) -> Path:
+        return Path(self.nusc.table_root) / f"{name}.json"
 
-    def _ego(self, sd: dict) -> np.ndarray:
-        pose = self.nusc.get("ego_pose", sd["ego_pose_token"])
-        return pose_matrix(pose["translation"], pose["rotation"])
+    def _pose(self, table: str, token: str, sd: dict, sample_token: str) -> np.ndarray:
+        """The ``table`` record ``token`` (of sample_data ``sd``) as a matrix; error if it is not finite."""
+        rec = self.nusc.get(table, token)
+        values = [*rec["translation"], *rec["rotation"]]
+        if not np.isfinite(np.asarray(values, dtype=np.float64)).all():
+            path = self._table(table)
+            raise NuScenesDataError(f"{path}: {table} {token} of {sd['filename']} contains NaN or Inf "
+                                    f"(sample {sample_token})", path, sample_token)
+        return pose_matrix(rec["translation"], rec["rotation"])
+
+    def _calib(self, sd: dict, sample_token: str) -> np.ndarray:
+        return self._pose("calibrated_sensor", sd["calibrated_sensor_token"], sd, sample_token)
+
+    def _ego(self, sd: dict, sample_token: str) -> np.ndarray:
+        return self._pose("ego_pose", sd["ego_pose_token"], sd, sample_token)
 
     def _points(self, key_sd: dict, global2lidar: np.ndarray, token: str) -> np.ndarray:
         key = load_lidar_file(self.dataroot / key_sd["filename"], token)
@@ -211,15 +240,11 @@ class NuScenesSource:
             sd = self.nusc.get("sample_data", sd["prev"])
             raw = load_lidar_file(self.dataroot / sd["filename"], token)
             raw = raw[~((np.abs(raw[:, 0]) < REMOVE_CLOSE_M) & (np.abs(raw[:, 1]) < REMOVE_CLOSE_M))]
-            sweep2key = global2lidar @ self._ego(sd) @ self._calib(sd)
-            _check_finite(token, **{f"pose of {sd['filename']}": sweep2key})
+            sweep2key = global2lidar @ self._ego(sd, token) @ self._calib(sd, token)
             xyz = raw[:, :3].astype(np.float64) @ sweep2key[:3, :3].T + sweep2key[:3, 3]
             dt = np.full((len(raw), 1), (key_sd["timestamp"] - sd["timestamp"]) * 1e-6)
             clouds.append(np.concatenate([xyz, raw[:, 3:4], dt], axis=1).astype(np.float32))
-        points = np.concatenate(clouds, axis=0)
-        if not np.isfinite(points).all():
-            raise NuScenesDataError(f"{self.dataroot / key_sd['filename']}: non-finite LiDAR values in sample {token}")
-        return points
+        return np.concatenate(clouds, axis=0)
 
     def _cameras(self, rec: dict, token: str):
         from PIL import Image
@@ -227,12 +252,18 @@ class NuScenesSource:
         images, intrinsics, cam2ego, cam_ego2global, stamps = [], [], [], [], []
         for name in CAMERA_NAMES:
             if name not in rec["data"]:
-                raise NuScenesDataError(f"sample {token}: no {name} sample_data")
+                raise NuScenesDataError(f"{self._table('sample_data')}: sample {token} has no {name} sample_data",
+                                        self._table("sample_data"), token)
             sd = self.nusc.get("sample_data", rec["data"][name])
             cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            intrinsics.append(np.asarray(cs["camera_intrinsic"], dtype=np.float64))
-            cam2ego.append(pose_matrix(cs["translation"], cs["rotation"]))
-            cam_ego2global.append(self._ego(sd))
+            k = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
+            if k.shape != (3, 3) or not np.isfinite(k).all():
+                path = self._table("calibrated_sensor")
+                raise NuScenesDataError(f"{path}: camera_intrinsic of {sd['filename']} is not a finite 3x3 matrix "
+                                        f"(sample {token})", path, token)
+            intrinsics.append(k)
+            cam2ego.append(self._calib(sd, token))
+            cam_ego2global.append(self._ego(sd, token))
             stamps.append(int(sd["timestamp"]))
             if self.load_images:
                 path = self.dataroot / sd["filename"]
@@ -240,25 +271,35 @@ class NuScenesSource:
                     with Image.open(path) as im:
                         images.append(np.asarray(im.convert("RGB")))
                 except (OSError, ValueError) as e:
-                    raise NuScenesDataError(f"{path}: cannot read {name} image of sample {token}: {e}") from e
+                    raise NuScenesDataError(f"{path}: cannot read {name} image of sample {token}: {e}",
+                                            path, token) from e
         if self.load_images:
             if len({im.shape for im in images}) != 1:
-                raise NuScenesDataError(f"sample {token}: camera images differ in size "
-                                        f"{sorted({im.shape for im in images})}")
+                path = self.dataroot / self.nusc.get("sample_data", rec["data"][CAMERA_NAMES[0]])["filename"]
+                raise NuScenesDataError(f"{path.parent.parent}: camera images of sample {token} differ in size "
+                                        f"{sorted({im.shape for im in images})}", path.parent.parent, token)
             image_array = np.stack(images)
         else:
             image_array = np.zeros((len(CAMERA_NAMES), 0, 0, 3), np.uint8)
-        out = (np.stack(intrinsics), np.stack(cam2ego), np.stack(cam_ego2global))
-        _check_finite(token, cam_intrinsics=out[0], cam2ego=out[1], cam_ego2global=out[2])
-        return image_array, *out, np.array(stamps, dtype=np.int64)
+        return (image_array, np.stack(intrinsics), np.stack(cam2ego), np.stack(cam_ego2global),
+                np.array(stamps, dtype=np.int64))
 
     def _annotations(self, rec: dict):
-        """(annotation record, label) of the sample's annotations that map to a detection class."""
+        """(annotation record, label) of the sample's annotations that map to a detection class; error on an
+        unknown category or a non-finite box."""
         for ann_token in rec["anns"]:
             ann = self.nusc.get("sample_annotation", ann_token)
             name = NUSCENES_CATEGORY_TO_CLASS.get(ann["category_name"])
             if name is None:
+                if ann["category_name"] not in NUSCENES_IGNORED_CATEGORIES:
+                    path = self._table("category")
+                    raise NuScenesDataError(f"{path}: unknown category {ann['category_name']!r} of annotation "
+                                            f"{ann_token} (sample {rec['token']})", path, rec["token"])
                 continue
+            if not np.isfinite(np.asarray([*ann["translation"], *ann["size"], *ann["rotation"]], np.float64)).all():
+                path = self._table("sample_annotation")
+                raise NuScenesDataError(f"{path}: annotation {ann_token} contains NaN or Inf (sample {rec['token']})",
+                                        path, rec["token"])
             if self.use_valid_flag and ann["num_lidar_pts"] + ann["num_radar_pts"] <= 0:
                 continue
             yield ann, DETECTION_CLASSES.index(name)
@@ -313,7 +354,7 @@ class NuScenesSource:
         mask = np.zeros(FUTURE_STEPS, dtype=bool)
         for k, token in enumerate(self._future_samples(rec)):
             sd = self.nusc.get("sample_data", self.nusc.get("sample", token)["data"]["LIDAR_TOP"])
-            origin = (self._ego(sd) @ self._calib(sd))[:3, 3]
+            origin = (self._ego(sd, rec["token"]) @ self._calib(sd, rec["token"]))[:3, 3]
             future[k] = _to_frame(global2lidar, origin)[:2]
             mask[k] = True
         return future.astype(np.float32), mask
@@ -353,22 +394,16 @@ class NuScenesSource:
         try:
             with np.load(path) as z:
                 semantics, camera = z["semantics"], z["mask_camera"]
-        except (OSError, KeyError, ValueError) as e:
-            raise NuScenesDataError(f"{path}: cannot read Occ3D labels of sample {token}: {e}") from e
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+            raise NuScenesDataError(f"{path}: cannot read Occ3D labels of sample {token}: {e}", path, token) from e
         if semantics.shape != OCC_GRID.shape or camera.shape != OCC_GRID.shape:
             raise NuScenesDataError(f"{path}: expected Occ3D arrays of shape {OCC_GRID.shape}, got "
-                                    f"{semantics.shape} and {camera.shape} (sample {token})")
+                                    f"{semantics.shape} and {camera.shape} (sample {token})", path, token)
         return semantics.astype(np.uint8), camera.astype(bool)
 
 
 def _to_frame(transform: np.ndarray, point: Sequence[float]) -> np.ndarray:
     return transform[:3, :3] @ np.asarray(point, dtype=np.float64) + transform[:3, 3]
-
-
-def _check_finite(token: str, **arrays: np.ndarray) -> None:
-    for name, value in arrays.items():
-        if not np.isfinite(value).all():
-            raise NuScenesDataError(f"sample {token}: {name} contains NaN or Inf")
 
 
 def _split_scenes(split: str | Sequence[str]) -> list[str]:

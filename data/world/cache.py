@@ -5,8 +5,10 @@ a scene is complete once its ``scene.json`` exists)::
 
     index.json                       {"format", "scenes": {scene_id: {"split", "num_frames"}}} (a listing;
                                      scene.json files are authoritative)
-    <scene_id>/scene.json            {"format", "scene_id", "config", "frames": [{"frame_index", "timestamp",
-                                     "sample_token", "prev_token", "next_token", "command", "sweep_chunks"}]}
+    <scene_id>/scene.json            {"format", "scene_id", "config", "classes" (the detection class names
+                                     ``labels`` index; optional, default ``DETECTION_CLASSES``), "frames":
+                                     [{"frame_index", "timestamp", "sample_token", "prev_token", "next_token",
+                                     "command", "sweep_chunks"}]}
     <scene_id>/<kkk>.npz             frame k: every array field of Sample except ``points`` and ``images``
                                      (bool masks bit-packed as ``<name>__bits`` + original shape ``<name>__shape``;
                                      absent optional fields omitted), ``frame_sweeps`` int64 [S+1] (simulation
@@ -18,6 +20,11 @@ a scene is complete once its ``scene.json`` exists)::
 
 A sweep is stored once, in the first frame that uses it; frame k's ``sweep_chunks`` lists the frames whose
 sweeps it needs. Points are assembled with :func:`~unilion.data.world.sweeps.assemble_points`.
+
+Reading checks the data and raises :class:`CacheDataError` (a :class:`~unilion.data.errors.SampleDataError`)
+naming the file and the sample token for a truncated or corrupt ``.npz`` (unreadable, missing arrays,
+non-finite or implausible points), a missing or corrupt PNG, a non-finite pose and a class name (or label)
+that is not a detection class; the assembled Sample must pass :meth:`~unilion.data.schema.Sample.validate`.
 """
 
 from __future__ import annotations
@@ -25,11 +32,14 @@ from __future__ import annotations
 import io
 import json
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-from ..classes import CAMERA_NAMES
+from ..classes import CAMERA_NAMES, DETECTION_CLASSES
+from ..errors import SampleDataError
 from ..schema import Sample
 from .png import decode_png, encode_png
 from .scene import RenderedScene
@@ -38,6 +48,14 @@ from .sweeps import Sweep, assemble_points
 FORMAT = "unilion-world-cache/1"
 _META = ("frame_index", "timestamp", "sample_token", "prev_token", "next_token", "command")
 _PACKED = ("agent_future_mask", "map_masks", "occupancy_camera_mask", "ego_future_mask")
+_POSES = ("lidar2ego", "ego2global", "cam2ego", "cam_ego2global", "sweep_lidar2global")
+_NPZ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+MAX_ABS_COORD_M = 1000.0
+"""A stored sweep point beyond this (its own LiDAR frame) is corrupt (the LiDAR reaches ``max_range``)."""
+
+
+class CacheDataError(SampleDataError):
+    """A bad file in the cache; the message names the file and the sample token."""
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -83,7 +101,8 @@ def write_scene(root: str | os.PathLike, scene: RenderedScene, config: dict, spl
         meta = {name: getattr(frame, name) for name in _META}
         meta["sweep_chunks"] = sorted({owner[n] for n in scene.frame_sweeps[k]})
         frames_meta.append(meta)
-    doc = {"format": FORMAT, "scene_id": scene.scene_id, "config": config, "frames": frames_meta}
+    doc = {"format": FORMAT, "scene_id": scene.scene_id, "config": config, "classes": list(DETECTION_CLASSES),
+           "frames": frames_meta}
     _atomic_write(folder / "scene.json", json.dumps(doc, indent=1).encode())
     _update_index(Path(root), scene.scene_id, split, len(scene.frames))
     return folder
@@ -103,7 +122,10 @@ def scene_meta(root: str | os.PathLike, scene_id: str) -> dict | None:
     path = Path(root) / scene_id / "scene.json"
     if not path.exists():
         return None
-    doc = json.loads(path.read_text())
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CacheDataError(f"{path}: unreadable scene index of scene {scene_id} ({e})", path) from None
     if doc.get("format") != FORMAT:
         raise ValueError(f"{path}: unknown cache format {doc.get('format')!r} (expected {FORMAT!r})")
     return doc
@@ -115,59 +137,98 @@ def read_sample(root: str | os.PathLike, scene_id: str, k: int, meta: dict | Non
     meta = meta if meta is not None else scene_meta(root, scene_id)
     if meta is None:
         raise ValueError(f"{folder}: scene {scene_id} is not in the cache")
-    frame, sweeps = _read_frame(folder, k)
-    for c in meta["frames"][k]["sweep_chunks"]:
-        if c != k:
-            sweeps.update(_read_frame(folder, c)[1])
     fm = meta["frames"][k]
+    token = fm["sample_token"]
+    npz = folder / f"{k:03d}.npz"
+    frame, sweeps = _read_frame(folder, k, token)
+    for c in fm["sweep_chunks"]:
+        if c != k:
+            sweeps.update(_read_frame(folder, c, token)[1])
     steps = [int(n) for n in frame.pop("frame_sweeps")]
     missing = [n for n in steps if n not in sweeps]
     if missing:
-        raise ValueError(f"{folder / f'{k:03d}.npz'}: sweeps {missing} of frame {k} are missing")
-    images = np.stack([_read_png(folder / f"{k:03d}_{cam}.png") for cam in CAMERA_NAMES])
+        raise CacheDataError(f"{npz}: sweeps {missing} of sample {token} are missing", npz, token)
+    frame["labels"] = _labels(frame["labels"], meta, npz, token)
+    images = np.stack([_read_png(folder / f"{k:03d}_{cam}.png", token) for cam in CAMERA_NAMES])
     sample = Sample(scene_id=scene_id, points=np.zeros((0, 5), np.float32), images=images,
                     map_masks=frame.pop("map_masks", None), occupancy=frame.pop("occupancy", None),
                     occupancy_camera_mask=frame.pop("occupancy_camera_mask", None),
                     **{name: fm[name] for name in _META}, **frame)
     sample.points = assemble_points([sweeps[n] for n in steps], sample.lidar2global, sample.timestamp)
+    try:
+        sample.validate()
+    except ValueError as e:
+        raise CacheDataError(f"{npz}: sample {token} is invalid: {e}", npz, token) from None
     return sample
 
 
-def read_labels(root: str | os.PathLike, scene_id: str, k: int) -> np.ndarray:
+def read_labels(root: str | os.PathLike, scene_id: str, k: int, meta: dict | None = None) -> np.ndarray:
     """int64 [M] ``labels`` of cached frame ``k`` (reads only that array)."""
     path = Path(root) / scene_id / f"{k:03d}.npz"
+    meta = meta if meta is not None else scene_meta(root, scene_id)
+    token = meta["frames"][k]["sample_token"] if meta is not None else f"{scene_id} frame {k}"
     try:
         with np.load(path) as z:
-            return z["labels"]
-    except (OSError, ValueError, KeyError, EOFError) as e:
-        raise ValueError(f"{path}: unreadable frame file ({e})") from None
+            labels = z["labels"]
+    except _NPZ_ERRORS as e:
+        raise CacheDataError(f"{path}: unreadable frame file of sample {token} ({e})", path, token) from None
+    return _labels(labels, meta or {}, path, token)
 
 
-def _read_frame(folder: Path, k: int) -> tuple[dict[str, np.ndarray], dict[int, Sweep]]:
+def _labels(labels: np.ndarray, meta: dict, path: Path, token: str) -> np.ndarray:
+    """``labels`` as indices into ``DETECTION_CLASSES`` (mapped through the scene's class names if they differ)."""
+    names = meta.get("classes", list(DETECTION_CLASSES))
+    labels = np.asarray(labels)
+    if labels.size and (labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(names)):
+        raise CacheDataError(f"{path}: labels of sample {token} are not indices of its {len(names)} class names",
+                             path, token)
+    unknown = sorted({names[i] for i in labels.tolist()} - set(DETECTION_CLASSES))
+    if unknown:
+        raise CacheDataError(f"{path}: unknown class name(s) {unknown} in sample {token}", path, token)
+    if list(names) == list(DETECTION_CLASSES):
+        return labels.astype(np.int64)
+    table = np.array([DETECTION_CLASSES.index(n) if n in DETECTION_CLASSES else -1 for n in names], np.int64)
+    return table[labels]
+
+
+def _read_frame(folder: Path, k: int, token: str) -> tuple[dict[str, np.ndarray], dict[int, Sweep]]:
     path = folder / f"{k:03d}.npz"
     try:
         with np.load(path) as z:
             data = {name: z[name] for name in z.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise ValueError(f"{path}: unreadable frame file ({e})") from None
-    for name in _PACKED:
-        if name + "__bits" in data:
-            shape = tuple(int(v) for v in data.pop(name + "__shape"))
-            bits = data.pop(name + "__bits")
-            data[name] = np.unpackbits(bits, count=int(np.prod(shape))).astype(bool).reshape(shape)
-    steps, offsets = data.pop("sweep_steps"), data.pop("sweep_offsets")
-    points, poses, times = data.pop("sweep_points"), data.pop("sweep_lidar2global"), data.pop("sweep_timestamps")
-    sweeps = {int(n): Sweep(points=points[offsets[i]:offsets[i + 1]], lidar2global=poses[i], timestamp=int(times[i]))
-              for i, n in enumerate(steps)}
+        for name in _PACKED:
+            if name + "__bits" in data:
+                shape = tuple(int(v) for v in data.pop(name + "__shape"))
+                bits = data.pop(name + "__bits")
+                data[name] = np.unpackbits(bits, count=int(np.prod(shape))).astype(bool).reshape(shape)
+        steps, offsets = data.pop("sweep_steps"), data.pop("sweep_offsets")
+        points, poses = data.pop("sweep_points"), data.pop("sweep_lidar2global")
+        times = data.pop("sweep_timestamps")
+        sweeps = {int(n): Sweep(points=points[offsets[i]:offsets[i + 1]], lidar2global=poses[i],
+                                timestamp=int(times[i])) for i, n in enumerate(steps)}
+    except (*_NPZ_ERRORS, IndexError, TypeError) as e:
+        raise CacheDataError(f"{path}: unreadable frame file of sample {token} ({type(e).__name__}: {e})",
+                             path, token) from None
+    for name in _POSES:
+        value = poses if name == "sweep_lidar2global" else data.get(name)
+        if value is not None and not np.isfinite(value).all():
+            raise CacheDataError(f"{path}: pose {name} of sample {token} contains NaN or Inf", path, token)
+    if points.ndim != 2 or points.shape[1] != 4 or not np.isfinite(points).all() \
+            or (np.abs(points[:, :3]) > MAX_ABS_COORD_M).any():
+        raise CacheDataError(f"{path}: corrupt LiDAR points of sample {token} (non-finite, implausible or "
+                             f"shape {points.shape})", path, token)
     return data, sweeps
 
 
-def _read_png(path: Path) -> np.ndarray:
+def _read_png(path: Path, token: str) -> np.ndarray:
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise ValueError(f"{path}: missing image ({e.strerror})") from None
-    return decode_png(data, str(path))
+        raise CacheDataError(f"{path}: missing image of sample {token} ({e.strerror})", path, token) from None
+    try:
+        return decode_png(data, str(path))
+    except ValueError as e:
+        raise CacheDataError(f"{e} (sample {token})", path, token) from None
 
 
 def read_scene(root: str | os.PathLike, scene_id: str) -> list[Sample]:

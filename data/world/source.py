@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections import OrderedDict
 
 import numpy as np
 
@@ -21,17 +22,22 @@ class ProceduralDataset:
     frame ``i % num_frames`` of scene ``i // num_frames`` (scene order, then time order).
 
     With ``root`` the scenes are read from the cache there, rendered and written on first use; without it they
-    are rendered in memory (the last scene is kept, so walking frames in order renders each scene once)."""
+    are rendered in memory and the ``scene_cache_size`` most recently used rendered scenes are kept (an LRU), so
+    a sequence sampler interleaving up to that many scenes renders each scene once. Bad cache files raise
+    :class:`~unilion.data.world.cache.CacheDataError` naming the file and the sample."""
 
     def __init__(self, root: str | os.PathLike | None = None, split: str = "train", num_scenes: int = 10,
-                 config: SceneConfig = SceneConfig(), first_seed: int = 0) -> None:
+                 config: SceneConfig = SceneConfig(), first_seed: int = 0, scene_cache_size: int = 4) -> None:
         if split not in SPLIT_SEED_BASE:
             raise ValueError(f"split: expected one of {sorted(SPLIT_SEED_BASE)}, got {split!r}")
+        if scene_cache_size < 1:
+            raise ValueError(f"scene_cache_size: expected >= 1, got {scene_cache_size}")
         self.root, self.split, self.config = root, split, config
+        self.scene_cache_size = int(scene_cache_size)
         self.seeds = [SPLIT_SEED_BASE[split] + first_seed + i for i in range(num_scenes)]
         self.scene_ids = [scene_id_of(s) for s in self.seeds]
         self._config_doc = _jsonable(dataclasses.asdict(config))
-        self._last: tuple[int, RenderedScene] | None = None
+        self._scenes: OrderedDict[int, RenderedScene] = OrderedDict()
         self._meta: dict[str, dict] = {}
 
     def __len__(self) -> int:
@@ -56,8 +62,7 @@ class ProceduralDataset:
         scene_index = i // self.config.num_frames
         if self.root is None:
             return self._rendered(scene_index).frames[k].labels
-        self._cached_meta(scene_index)
-        return cache.read_labels(self.root, scene_id, k)
+        return cache.read_labels(self.root, scene_id, k, self._cached_meta(scene_index))
 
     def prepare(self) -> None:
         """Render and cache every scene not cached yet (needs ``root``)."""
@@ -67,16 +72,22 @@ class ProceduralDataset:
             self._cached_meta(j)
 
     def _rendered(self, scene_index: int) -> RenderedScene:
-        if self._last is None or self._last[0] != scene_index:
-            self._last = (scene_index, render_scene(self.seeds[scene_index], self.config))
-        return self._last[1]
+        if scene_index in self._scenes:
+            self._scenes.move_to_end(scene_index)
+        else:
+            self._scenes[scene_index] = render_scene(self.seeds[scene_index], self.config)
+            while len(self._scenes) > self.scene_cache_size:
+                self._scenes.popitem(last=False)
+        return self._scenes[scene_index]
 
     def _cached_meta(self, scene_index: int) -> dict:
         scene_id = self.scene_ids[scene_index]
         if scene_id not in self._meta:
             meta = cache.scene_meta(self.root, scene_id)
             if meta is None:
-                cache.write_scene(self.root, self._rendered(scene_index), self._config_doc, self.split)
+                # not through the LRU: once on disk the scene is read from there
+                cache.write_scene(self.root, render_scene(self.seeds[scene_index], self.config), self._config_doc,
+                                  self.split)
                 meta = cache.scene_meta(self.root, scene_id)
             if meta["config"] != self._config_doc:
                 raise ValueError(f"{os.path.join(self.root, scene_id)}: cached with a different SceneConfig; "
