@@ -102,13 +102,28 @@ def test_encoder_shapes_and_backward():
 
 
 def test_paper_encoder_structure():
-    enc = CameraEncoder.from_config(load_config("paper_lc"))
+    with torch.device("meta"):  # structure only: skip the CPU init of ResNet-50
+        enc = CameraEncoder.from_config(load_config("paper_lc"))
     assert enc.num_bins == 118 and enc.top_k == 4 and enc.out_channels == 128
     assert enc.backbone.name == "resnet50" and enc.neck.out_channels == 256
     convs = [m for m in enc.depth_net.net if isinstance(m, torch.nn.Conv2d)]
     assert len(convs) == 3 and convs[0].in_channels == 256 + 64 and convs[-1].out_channels == 118 + 128
     strides = [m.stride[0] for m in enc.depth_net.depth_branch if isinstance(m, torch.nn.Conv2d)]
     assert math.prod(strides) == 8 and enc.depth_loss_weight == 0.05
+
+
+@pytest.mark.parametrize("name", ["paper_lc", "paper_lct"])
+def test_paper_image_features_at_stride_8(name):
+    """Shape inference on the meta device for the paper's 6 images: ResNet-50 256x704 -> 32x88, Swin-T
+    384x1056 -> 48x132, 256 FPN channels, 118 depth logits + 128 features."""
+    config = load_config(name)
+    h, w = config.camera.image_size
+    with torch.device("meta"):
+        enc = CameraEncoder.from_config(config)
+        feats = enc.neck(enc.backbone(torch.empty(6, 3, h, w)))
+        logits, context = enc.depth_net(feats, torch.empty(6, 1, h, w))
+    assert feats.shape == (6, 256, h // 8, w // 8)
+    assert logits.shape == (6, 118, h // 8, w // 8) and context.shape == (6, 128, h // 8, w // 8)
 
 
 def test_camera_voxels_lie_where_the_camera_looks():
