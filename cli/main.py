@@ -2,6 +2,7 @@
 
 ``unilion info``: versions, backends (does each initialise, which ops it implements) and devices.
 ``unilion bench``: time the registered op benchmarks per backend and print a markdown table.
+``unilion data preview``: write a PNG of one data frame (BEV + cameras); see ``unilion.data.preview``.
 """
 
 from __future__ import annotations
@@ -171,6 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "markdown table (progress goes to stderr).")
     add_bench_arguments(bench_parser)
     bench_parser.set_defaults(run=lambda args: bench(args, bench_parser))
+    from unilion.data.preview_cli import add_preview_command
+
+    data_parser = commands.add_parser("data", help="look at the data", description="Data tools.")
+    add_preview_command(data_parser.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND"))
     return parser
 
 
