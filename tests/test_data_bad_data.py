@@ -27,6 +27,7 @@ from unilion.data.world.scene import SceneConfig
 from unilion.data.world.source import ProceduralDataset
 
 SMALL = AugmentConfig(image=ImageAugConfig(final_size=(24, 40)))
+FAST = AugmentConfig(bev=None, image=ImageAugConfig(final_size=(24, 40)))  # skip tests: no BEV resampling
 # 10 sweeps, so frame 1's point cloud uses a sweep stored in frame 0's file
 CFG = SceneConfig(num_frames=3, num_sweeps=10, camera=CameraConfig(32, 18), lidar=LidarConfig(beams=8, azimuth_steps=120))
 
@@ -160,8 +161,8 @@ def test_nuscenes_skip_logs_and_substitutes(tiny, caplog):
     last = Path(tiny.root) / _sd(source, 7, "CAM_BACK")["filename"]  # last frame of scene-0001
     last.unlink()
     with pytest.raises(SampleDataError):
-        DrivingDataset(source, SMALL)[1]
-    ds = DrivingDataset(source, SMALL, on_error="skip")
+        DrivingDataset(source, FAST)[1]
+    ds = DrivingDataset(source, FAST, on_error="skip")
     with caplog.at_level(logging.WARNING, logger="unilion.data.dataset"):
         item = ds[1]
     assert item.index == 2 and item.frame.sample.frame_index == 2
@@ -323,8 +324,8 @@ def test_cache_skip_yields_valid_batches(world, caplog):
     (folder / "001_CAM_BACK.png").unlink()
     (folder / "002.npz").write_bytes(b"PK\x03\x04 not a zip any more")
     with pytest.raises(SampleDataError):
-        DrivingDataset(ds, SMALL)[1]
-    dataset = DrivingDataset(ds, SMALL, on_error="skip")
+        DrivingDataset(ds, FAST)[1]
+    dataset = DrivingDataset(ds, FAST, on_error="skip")
     with caplog.at_level(logging.WARNING, logger="unilion.data.dataset"):
         items = [dataset[i] for i in range(len(dataset))]
     assert [it.index for it in items] == [0, 3, 3, 3, 4, 5]
@@ -348,8 +349,8 @@ def test_skip_gives_up_after_max_skips(world):
     for k in range(3):
         (folder / f"{k:03d}_CAM_FRONT.png").unlink()
     with pytest.raises(SampleDataError, match="no loadable sample"):
-        DrivingDataset(ds, SMALL, on_error="skip", max_skips=2)[0]
-    assert DrivingDataset(ds, SMALL, on_error="skip", max_skips=3)[0].index == 3
+        DrivingDataset(ds, FAST, on_error="skip", max_skips=2)[0]
+    assert DrivingDataset(ds, FAST, on_error="skip", max_skips=3)[0].index == 3
     with pytest.raises(ValueError, match="on_error"):
         DrivingDataset(ds, on_error="ignore")
 
