@@ -29,7 +29,8 @@ from unilion.data.world.source import ProceduralDataset
 SMALL = AugmentConfig(image=ImageAugConfig(final_size=(24, 40)))
 FAST = AugmentConfig(bev=None, image=ImageAugConfig(final_size=(24, 40)))  # skip tests: no BEV resampling
 # 10 sweeps, so frame 1's point cloud uses a sweep stored in frame 0's file
-CFG = SceneConfig(num_frames=3, num_sweeps=10, camera=CameraConfig(32, 18), lidar=LidarConfig(beams=8, azimuth_steps=120))
+CFG = SceneConfig(num_frames=3, num_sweeps=10, camera=CameraConfig(32, 18),
+                  lidar=LidarConfig(beams=8, azimuth_steps=120))
 
 
 # ------------------------------------------------------------------------------------------------- nuScenes

@@ -55,8 +55,9 @@ def test_batch_fields_are_what_the_encoders_take(batches):
         assert set(p[:, 0].unique().tolist()) == {0.0, 1.0} and (p[1:, 0] >= p[:-1, 0]).all()
         assert (p[:, 5] >= 0).all() and (p[:, 5] > 0).any()  # past sweeps have Δt > 0
         assert b.images.dtype == torch.float32 and b.images.shape == (2, 6, 3, *IMAGE_SIZE)
-        for name, shape in [("cam2lidar", (2, 6, 4, 4)), ("cam_intrinsics", (2, 6, 3, 3)), ("img_aug_rot", (2, 6, 3, 3)),
-                            ("img_aug_trans", (2, 6, 3)), ("bda", (2, 4, 4)), ("lidar2global", (2, 4, 4))]:
+        for name, shape in [("cam2lidar", (2, 6, 4, 4)), ("cam_intrinsics", (2, 6, 3, 3)),
+                            ("img_aug_rot", (2, 6, 3, 3)), ("img_aug_trans", (2, 6, 3)), ("bda", (2, 4, 4)),
+                            ("lidar2global", (2, 4, 4))]:
             value = getattr(b, name)
             assert value.dtype == torch.float64 and value.shape == shape and torch.isfinite(value).all(), name
         m = b.boxes.shape[1]
