@@ -23,7 +23,9 @@ class ProceduralDataset:
 
     With ``root`` the scenes are read from the cache there, rendered and written on first use; without it they
     are rendered in memory and the ``scene_cache_size`` most recently used rendered scenes are kept (an LRU), so
-    a sequence sampler interleaving up to that many scenes renders each scene once. Bad cache files raise
+    a sequence sampler interleaving up to that many scenes renders each scene once (memory: a default 40-frame
+    scene holds about 280 MiB of arrays, and every DataLoader worker keeps its own LRU; for many workers or slots
+    use the disk cache, ``root``). Bad cache files raise
     :class:`~unilion.data.world.cache.CacheDataError` naming the file and the sample."""
 
     def __init__(self, root: str | os.PathLike | None = None, split: str = "train", num_scenes: int = 10,
