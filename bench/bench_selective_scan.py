@@ -7,8 +7,7 @@
 Inputs as in the Mamba mixer: z, D, delta_bias, delta_softplus, one group of B/C, float32. GB/s counts the
 bytes a pass must move at least (forward: read u, delta, z, B, C, write y; backward: read u, delta, z, dy,
 B, C, write du, ddelta, dz, dB, dC). ``--warp-plans`` also times the Warp kernels alone under other
-schedules (``CHUNKxSUB`` chunk-parallel, threads chunk-fastest; ``CHUNKxSUBc`` channel-fastest; ``seq`` one
-thread per channel).
+schedules (``CHUNKxSUB`` chunk-parallel, ``seq`` one thread per channel).
 """
 
 from __future__ import annotations
@@ -98,8 +97,8 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     grad = torch.randn_like(u)
     calls: dict[str, dict[str, Callable[[], None]]] = {}
     for name in plans:
-        chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if name == "seq" else map(int, name.rstrip("c").split("x"))
-        plan = warp_scan.Plan(name != "seq", chunk, sub, chunk_major=not name.endswith("c"))
+        chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if name == "seq" else map(int, name.split("x"))
+        plan = warp_scan.Plan(name != "seq", chunk, sub)
         saved = warp_scan.forward(*args, True, plan)[2]
         calls[f"warp[{name}]"] = {
             "forward": functools.partial(warp_scan.forward, *args, False, plan),

@@ -44,21 +44,16 @@ CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHU
 SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time (one sub-chunk per chunk)
 CHUNK_CUDA = 16      # CUDA: short chunks give (chunks x channels) threads enough to fill the GPU
 SUB_CUDA = 4         # CUDA: thread-local arrays live in (L1-cached) local memory, so keep them small
-CHUNK_MAJOR_CUDA = True
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
-    """How a launch walks the sequence: ``parallel`` one thread per (chunk, channel), else per channel;
-    ``chunk_major`` numbers a parallel launch's threads chunk-fastest (a warp reads 32 consecutive chunks of
-    one channel: coalesced) instead of channel-fastest (a block shares its time steps: dB/dC summed per
-    block)."""
+    """How a launch walks the sequence: ``parallel`` one thread per (chunk, channel), else per channel."""
 
     parallel: bool
     chunk: int
     sub: int
-    chunk_major: bool = True
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -67,7 +62,7 @@ class Plan:
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
         """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU."""
-        return Plan(True, CHUNK_CUDA, SUB_CUDA, CHUNK_MAJOR_CUDA) if device.type == "cuda" else Plan(False, CHUNK, SUB_CPU)
+        return Plan(True, CHUNK_CUDA, SUB_CUDA) if device.type == "cuda" else Plan(False, CHUNK, SUB_CPU)
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
@@ -76,12 +71,11 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 
 
 @functools.cache
-def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
-             chunk_major: bool) -> types.SimpleNamespace:
+def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int
+             ) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
-    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), and the plan's chunk and sub-chunk
-    lengths and thread numbering."""
+    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -91,9 +85,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
-    # CUDA unrolls the chunk loops (compile-time trip counts with a guard for the last chunk), so the
-    # per-step arrays stay in registers and loads issue ahead of the recurrence
-    options = {"enable_backward": False, "max_unroll": max(16, n, chunk if cuda else 0)}
+    options = {"enable_backward": False, "max_unroll": max(16, n)}
     if not cuda:
         options["cpu_compiler_flags"] = _CPU_FLAGS
     one = scalar(1.0)
@@ -165,13 +157,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     @wp.func(inline=True)
     def load_chunk(arr: wp.array(dtype=scalar), base: int, t0: int, t1: int, shift: scalar) -> chunk_steps:
         r = chunk_steps()
-        if wp.static(cuda):
-            for i in range(CHUNK):
-                if t0 + i < t1:
-                    r[i] = arr[base + t0 + i] + shift
-        else:
-            for i in range(t1 - t0):
-                r[i] = arr[base + t0 + i] + shift
+        for i in range(t1 - t0):
+            r[i] = arr[base + t0 + i] + shift
         return r
 
     @wp.func(inline=True)
@@ -207,12 +194,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         k_lo = 0
         k_hi = nchunks
         if parallel != 0:
-            if wp.static(chunk_major):
-                c = tid // nchunks
-                k_lo = tid % nchunks
-            else:
-                c = tid % (batch * dim)
-                k_lo = tid // (batch * dim)
+            c = tid % (batch * dim)
+            k_lo = tid // (batch * dim)
             k_hi = k_lo + 1
         bd = channel(c, batch, dim, batch_major)
         return wp.vec4i(bd[0], bd[1], k_lo, k_hi)
@@ -247,16 +230,14 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 dts = map_softplus(dts)
             if wp.static(gated):
                 gates = map_silu(load_chunk(z, base, t0, t1, zero))
-            for j in range(CHUNK):
-                t = t0 + j
-                if t < t1:
-                    dt = dts[j]
-                    ut = u[base + t]
-                    h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
-                    y = wp.dot(Ct[bc + t], h) + dd * ut
-                    if wp.static(gated):
-                        y = y * gates[j]
-                    out[base + t] = y
+            for t in range(t0, t1):
+                dt = dts[t - t0]
+                ut = u[base + t]
+                h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
+                y = wp.dot(Ct[bc + t], h) + dd * ut
+                if wp.static(gated):
+                    y = y * gates[t - t0]
+                out[base + t] = y
         if item[3] == nchunks:
             last[row] = h
 
@@ -279,12 +260,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             dts = map_softplus(dts)
         h = vec()
         total = zero
-        for j in range(CHUNK):
-            t = t0 + j
-            if t < t1:
-                dt = dts[j]
-                h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
-                total += dt
+        for t in range(t0, t1):
+            dt = dts[t - t0]
+            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
+            total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
 
@@ -329,16 +308,14 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             gates = map_silu(load_chunk(z, base, t0, t1, zero))
         carry = vec()
         total = zero
-        for jr in range(CHUNK):
-            j = CHUNK - 1 - jr
-            t = t0 + j
-            if t < t1:
-                dy = dout[base + t]
-                if wp.static(gated):
-                    dy = dy * gates[j]
-                dt = dts[j]
-                carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
-                total += dt
+        for tr in range(t0, t1):
+            t = t1 - 1 - (tr - t0)
+            dy = dout[base + t]
+            if wp.static(gated):
+                dy = dy * gates[t - t0]
+            dt = dts[t - t0]
+            carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
+            total += dt
         carries[row * nchunks + item[2]] = carry
         dt_sums[row * nchunks + item[2]] = total
 
@@ -400,58 +377,52 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             for s in range(nsub):
                 starts[s] = h
                 if wp.static(nsub > 1):
-                    for i in range(sub):
-                        t = t0 + s * sub + i
-                        if t < t1:
-                            dt = dts[t - t0]
-                            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
+                    for t in range(t0 + s * sub, wp.min(t0 + s * sub + sub, t1)):
+                        dt = dts[t - t0]
+                        h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
             for sr in range(nsub):
                 s0 = t0 + (nsub - 1 - sr) * sub
                 s1 = wp.min(s0 + sub, t1)
                 # pass 2: recompute this sub-chunk's states and decays
                 h = starts[nsub - 1 - sr]
-                for i in range(sub):
-                    t = s0 + i
-                    if t < s1:
-                        dt = dts[t - t0]
-                        decay = vexp(dt * a)
-                        h = wp.cw_mul(decay, h) + (dt * u[base + t]) * Bt[bc + t]
-                        hs[i] = h
-                        decays[i] = decay
+                for t in range(s0, s1):
+                    dt = dts[t - t0]
+                    decay = vexp(dt * a)
+                    h = wp.cw_mul(decay, h) + (dt * u[base + t]) * Bt[bc + t]
+                    hs[t - s0] = h
+                    decays[t - s0] = decay
                 # pass 3: reverse recurrence
-                for ir in range(sub):
-                    i = sub - 1 - ir
-                    t = s0 + i
-                    if t < s1:
-                        j = t - t0
-                        h = hs[i]
-                        dt = dts[j]
-                        ut = u[base + t]
-                        bt = Bt[bc + t]
-                        ct = Ct[bc + t]
-                        dy = dout[base + t]
-                        if wp.static(gated):
-                            dz[base + t] = dy * (wp.dot(ct, h) + dd * ut) * dgates[j]
-                            dy = dy * gates[j]
-                        g = carry + dy * ct
-                        dtu = dt * ut
-                        if wp.static(tiled):
-                            # sum over the block's channels first: one atomic per state per block
-                            wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dy * h), axis=1), offset=(bc + t) * n)
-                            wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g), axis=1), offset=(bc + t) * n)
-                        else:
-                            wp.atomic_add(dCt, bc + t, dy * h)
-                            wp.atomic_add(dBt, bc + t, dtu * g)
-                        gb = wp.dot(g, bt)
-                        # exp(dt A) * h_{t-1} = h_t - dt u B_t: the decay term without h_{t-1}
-                        ga = wp.cw_mul(g, h - dtu * bt)
-                        dA_acc = dA_acc + dt * ga
-                        ddx = (ut * gb + wp.dot(ga, a)) * dsps[j]
-                        ddelta[base + t] = ddx
-                        dbias_acc += ddx
-                        du[base + t] = dy * dd + dt * gb
-                        dD_acc += dy * ut
-                        carry = wp.cw_mul(decays[i], g)
+                for tr in range(s0, s1):
+                    t = s1 - 1 - (tr - s0)
+                    j = t - t0
+                    h = hs[t - s0]
+                    dt = dts[j]
+                    ut = u[base + t]
+                    bt = Bt[bc + t]
+                    ct = Ct[bc + t]
+                    dy = dout[base + t]
+                    if wp.static(gated):
+                        dz[base + t] = dy * (wp.dot(ct, h) + dd * ut) * dgates[j]
+                        dy = dy * gates[j]
+                    g = carry + dy * ct
+                    dtu = dt * ut
+                    if wp.static(tiled):
+                        # sum over the block's channels first: one atomic per state per block
+                        wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dy * h), axis=1), offset=(bc + t) * n)
+                        wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g), axis=1), offset=(bc + t) * n)
+                    else:
+                        wp.atomic_add(dCt, bc + t, dy * h)
+                        wp.atomic_add(dBt, bc + t, dtu * g)
+                    gb = wp.dot(g, bt)
+                    # exp(dt A) * h_{t-1} = h_t - dt u B_t: the decay term without h_{t-1}
+                    ga = wp.cw_mul(g, h - dtu * bt)
+                    dA_acc = dA_acc + dt * ga
+                    ddx = (ut * gb + wp.dot(ga, a)) * dsps[j]
+                    ddelta[base + t] = ddx
+                    dbias_acc += ddx
+                    du[base + t] = dy * dd + dt * gb
+                    dD_acc += dy * ut
+                    carry = wp.cw_mul(decays[t - s0], g)
         dA_rows[out_row] = dA_acc
         dD_rows[out_row] = dD_acc
         dbias_rows[out_row] = dbias_acc
@@ -497,11 +468,6 @@ def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.T
         f.result()
 
 
-def _shard_unit(plan: Plan, group_size: int, nchunks: int) -> int:
-    """Threads of a parallel launch that one (batch, group) block of channels spans contiguously."""
-    return group_size * nchunks if plan.chunk_major else group_size
-
-
 def _rows(t: torch.Tensor, vec: Any) -> Any:
     """A contiguous (..., N) tensor as a flat Warp array of N-vectors."""
     flat = t.reshape(-1, t.shape[-1])
@@ -521,14 +487,11 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
-    chunk_major = plan.parallel and plan.chunk_major
-    tiled = cuda and not chunk_major and (dim // groups) % BLOCK == 0
-    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
-                  chunk_major)
+    tiled = cuda and (dim // groups) % BLOCK == 0
+    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub)
     zeros = u.new_zeros(dim)
-    # channels batch-major (a block is one (batch, group)) on the CPU, when tiled or chunk-major (a warp's
-    # dB/dC atomics hit 32 time steps); else batch-fastest (they hit 32 batch rows)
-    sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled or chunk_major), int(delta_softplus)]
+    # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
+    sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
     arrays = [_flat(u), _flat(delta), _rows(A, ks.vec), _rows(B.transpose(-1, -2).contiguous(), ks.vec),
               _rows(C.transpose(-1, -2).contiguous(), ks.vec), _flat(zeros if D is None else D),
               _flat(u if z is None else z), _flat(zeros if delta_bias is None else delta_bias)]
@@ -569,7 +532,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         warp_runtime.launch(ks.chunk_ends, channels * nchunks,
                             [*sizes, *arrays[:4], arrays[7], _rows(ends, ks.vec), _flat(dt_sums)], like=u)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
-        _launch(ks.forward, channels * nchunks, _shard_unit(plan, dim // B.shape[1], nchunks),
+        _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, 0, 1, *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
     else:
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
@@ -617,7 +580,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     else:
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
         threads = channels
-    _launch(ks.backward, threads, _shard_unit(plan, dim // groups, nchunks) if parallel_launch else dim // groups,
+    _launch(ks.backward, threads, dim // groups,
             [*sizes, int(grad_last is not None), int(parallel_launch), *arrays, _rows(saved, ks.vec),
              _flat(grad_out), _rows(dlast, ks.vec), _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec),
              _rows(dCt, ks.vec), _flat(dBt), _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)],
