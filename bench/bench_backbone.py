@@ -218,7 +218,8 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     lines = ["| config | inputs | batch | backend | module | forward ms | fwd+bwd ms | forward peak MB | "
              "fwd+bwd peak MB (above start) |", "|" + " --- |" * 9]
     for r in rows:
-        lines.append(f"| {r['config']} | {r['inputs']} | {r['batch']} | {r['backend']} | {r['module']} | "
+        config = r["config"] + (" (checkpointed)" if r.get("checkpoint") else "")
+        lines.append(f"| {config} | {r['inputs']} | {r['batch']} | {r['backend']} | {r['module']} | "
                      f"{fmt(r['fwd_ms'])} | {fmt(r['fwdbwd_ms'])} | {fmt(r['fwd_peak_mb'])} | "
                      f"{fmt(r['fwdbwd_peak_mb'])} ({fmt(r['fwdbwd_delta_mb'])}) |")
     return "\n".join(lines)
@@ -236,6 +237,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sweeps", type=int, default=10, help="past LiDAR sweeps per frame (0-10)")
     parser.add_argument("--azimuth-steps", type=int, default=1084, help="LiDAR firings per revolution")
     parser.add_argument("--no-modules", action="store_true", help="time only the whole backbone")
+    parser.add_argument("--checkpoint", action="store_true",
+                        help="activation checkpointing per 3D-backbone block (UniLIONBackbone.checkpoint_blocks)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
@@ -251,7 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for config in args.config:
         torch.manual_seed(args.seed)
-        model = UniLIONBackbone.from_config(config).to(device)
+        model = UniLIONBackbone.from_config(config, checkpoint_blocks=args.checkpoint).to(device)
         inputs = model.check_inputs(normalize_inputs(args.inputs) if args.inputs else None)
         params = sum(p.numel() for p in model.parameters())
         print(f"{model.config.name}: {params:,} parameters, inputs {inputs}, grid {model.config.grid.spatial_shape}, "
@@ -264,7 +267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     found = bench_one(model, frames, inputs, device, repeat, args.warmup, not args.no_modules)
                 for row in found:
                     row.update(config=model.config.name, inputs=inputs, batch=batch_size, backend=backend, device=card,
-                               repeat=repeat)
+                               repeat=repeat, checkpoint=args.checkpoint)
                 print(markdown(found), flush=True)
                 print(f"counts: {found[0]['counts']}", flush=True)
                 rows.extend(found)

@@ -73,7 +73,7 @@ class UniLIONBackbone(nn.Module):
     (slots also reset by themselves on a new scene, a gap > ``temporal.max_gap`` or a sequence start).
     """
 
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: ModelConfig, checkpoint_blocks: bool = False) -> None:
         super().__init__()
         self.config = config
         self.lidar = LidarEncoder.from_config(config)
@@ -84,15 +84,28 @@ class UniLIONBackbone(nn.Module):
         self.height_compression = HeightCompression(config.dim, config.output_z)
         self.bev = BEVBackbone.from_config(config)
         self.out_channels = self.bev.out_channels
+        self.checkpoint_blocks = checkpoint_blocks
+
+    @property
+    def checkpoint_blocks(self) -> bool:
+        """Recompute each 3D-backbone block's activations in the backward instead of keeping them (training memory
+        at the paper grid: about 2.4 GB per block for 3e4 voxels in float32 without it). The recompute runs the
+        blocks' BatchNorms (position embedding) a second time, so their running statistics update twice a step."""
+        return self.backbone3d.checkpoint_blocks
+
+    @checkpoint_blocks.setter
+    def checkpoint_blocks(self, value: bool) -> None:
+        self.backbone3d.checkpoint_blocks = bool(value)
 
     @classmethod
-    def from_config(cls, config: ModelConfig | str | Path, overrides: dict | None = None) -> UniLIONBackbone:
+    def from_config(cls, config: ModelConfig | str | Path, overrides: dict | None = None,
+                    checkpoint_blocks: bool = False) -> UniLIONBackbone:
         """From a ``ModelConfig`` or a config name / YAML path (``load_config``, with ``overrides``)."""
         if not isinstance(config, ModelConfig):
             config = load_config(config, overrides)
         elif overrides:
             raise ValueError("overrides: only with a config name or path")
-        return cls(config)
+        return cls(config, checkpoint_blocks)
 
     @property
     def default_inputs(self) -> str:

@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
+import torch.utils.checkpoint
 from torch import nn
 
 from unilion.autograd.merge import merge
@@ -50,6 +51,10 @@ def _int_tuple(name: str, value: Sequence[int], length: int) -> tuple[int, ...]:
     if len(out) != length or any(v <= 0 for v in out):
         raise ValueError(f"{name}: expected {length} positive ints, got {value!r}")
     return out
+
+
+def _block_step(block: nn.Module, down: nn.Module, x: SparseVoxels) -> SparseVoxels:
+    return down(block(x)).voxels
 
 
 class UniLIONBackbone3D(nn.Module):
@@ -108,6 +113,9 @@ class UniLIONBackbone3D(nn.Module):
                                                 generation_offsets=generation_offsets) for _ in range(num_blocks))
         self.out_layer = UniLIONLayer(dim, output_window, output_group_size, output_shifted, operator, operator_kwargs,
                                       rates[-2:])
+        # Activation checkpointing per block (set by the owner, e.g. UniLIONBackbone): a block's activations are
+        # recomputed in the backward instead of kept (GBs per block at the paper grid).
+        self.checkpoint_blocks = False
 
     @property
     def out_spatial_shape(self) -> tuple[int, int, int]:
@@ -174,7 +182,10 @@ class UniLIONBackbone3D(nn.Module):
         x = self.input_sfd(x)
         x = x.replace(features=self.input_sfd_norm(x.features))
         for block, down in zip(self.blocks, self.downs):
-            x = down(block(x)).voxels
+            if self.checkpoint_blocks and torch.is_grad_enabled():
+                x = torch.utils.checkpoint.checkpoint(_block_step, block, down, x, use_reentrant=False)
+            else:
+                x = _block_step(block, down, x)
         return self.out_layer(x)
 
     def forward(self, voxels: SparseVoxels) -> SparseVoxels:

@@ -235,6 +235,27 @@ def test_same_seed_same_output(items):
                            first.state_dict()["lidar.pfn_layers.0.linear.weight"])
 
 
+def test_block_checkpointing_gives_the_same_output_and_gradients(model, items):
+    batch = collate([items["a"][1]])
+    model.train()
+    results = []
+    for checkpoint in (False, True):
+        model.checkpoint_blocks = checkpoint
+        model.zero_grad(set_to_none=True)
+        torch.manual_seed(7)  # drop path; the recompute replays it
+        out = model(batch, "L")
+        out.bev.square().mean().backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        results.append((out.bev.detach(), grads))
+    model.checkpoint_blocks = False
+    model.zero_grad(set_to_none=True)
+    (bev0, grads0), (bev1, grads1) = results
+    assert torch.equal(bev0, bev1)
+    assert grads0.keys() == grads1.keys() and any(n.startswith("backbone3d.blocks.") for n in grads1)
+    for name in grads0:
+        torch.testing.assert_close(grads1[name], grads0[name], rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_input_set_names_and_missing_branches():
     assert normalize_inputs("cl") == "LC" and normalize_inputs("TCL") == "LCT"
     for bad in ("", "C", "LX", "LL", "T"):
