@@ -235,9 +235,12 @@ def test_same_seed_same_output(items):
                            first.state_dict()["lidar.pfn_layers.0.linear.weight"])
 
 
-def test_block_checkpointing_gives_the_same_output_and_gradients(model, items):
+def test_block_checkpointing_gives_the_same_output_and_gradients(model, items, monkeypatch):
     batch = collate([items["a"][1]])
     model.train()
+    calls = []
+    real = torch.utils.checkpoint.checkpoint
+    monkeypatch.setattr(torch.utils.checkpoint, "checkpoint", lambda *a, **k: calls.append(1) or real(*a, **k))
     results = []
     for checkpoint in (False, True):
         model.checkpoint_blocks = checkpoint
@@ -250,6 +253,7 @@ def test_block_checkpointing_gives_the_same_output_and_gradients(model, items):
     model.checkpoint_blocks = False
     model.zero_grad(set_to_none=True)
     (bev0, grads0), (bev1, grads1) = results
+    assert len(calls) == model.backbone3d.num_blocks  # only the checkpointed run, once per block
     assert torch.equal(bev0, bev1)
     assert grads0.keys() == grads1.keys() and any(n.startswith("backbone3d.blocks.") for n in grads1)
     for name in grads0:
