@@ -231,8 +231,9 @@ def check_size(size: str) -> str:
 
 
 @contextlib.contextmanager
-def _one_thread() -> Iterator[None]:
-    # The scene's tensors are small: one thread is faster than paying for OpenMP fork/join on each op.
+def one_thread() -> Iterator[None]:
+    """Run with one torch thread: for small tensors one thread beats paying OpenMP fork/join on each op
+    (and on a shared 2-core machine, contention makes that far worse)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -246,7 +247,7 @@ def _points(device: str, size: str, seed: int) -> tuple[torch.Tensor, torch.Tens
     total = SIZES[check_size(size)]
     counts = [total // BATCH_SIZE + (b < total % BATCH_SIZE) for b in range(BATCH_SIZE)]
     samples = []
-    with _one_thread():
+    with one_thread():
         for b, count in enumerate(counts):
             gen = torch.Generator().manual_seed(seed * 1_000_003 + b)
             samples.append(_sample_points(gen, count))

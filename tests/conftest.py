@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from unilion.bench.workloads import one_thread
 from unilion.kernels import BACKENDS
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -18,3 +19,10 @@ def backend(request: pytest.FixtureRequest) -> str:
 @pytest.fixture(params=DEVICES)
 def device(request: pytest.FixtureRequest) -> torch.device:
     return torch.device(request.param)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Small-tensor model tests run on one torch thread (see ``unilion.bench.workloads.one_thread``)."""
+    with one_thread():
+        yield

@@ -19,16 +19,12 @@ from unilion.data.world import ProceduralDataset, SceneConfig
 from unilion.data.world.camera import CameraConfig
 from unilion.data.world.lidar import LidarConfig
 from unilion.model.temporal_memory import TemporalMemory
-from unilion_model_cases import one_thread
 
 TINY_RANGE = (-25.6, -25.6, -3.0, 25.6, 25.6, 5.0)
 T0 = 1_600_000_000_000_000  # µs
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def pose(yaw: float, t: tuple[float, float, float]) -> torch.Tensor:

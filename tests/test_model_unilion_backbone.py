@@ -18,7 +18,6 @@ from unilion.data.world.camera import CameraConfig
 from unilion.data.world.lidar import LidarConfig
 from unilion.model.config import load_config
 from unilion.model.unilion_backbone import INPUT_SETS, UniLIONBackbone, normalize_inputs
-from unilion_model_cases import one_thread
 
 IMAGE_SIZE = (64, 176)
 OVERRIDES = {"camera": {"image_size": list(IMAGE_SIZE)}}
@@ -27,10 +26,7 @@ WORLD = SceneConfig(num_frames=4, num_sweeps=0, lidar=LidarConfig(azimuth_steps=
 MODULES = ("lidar", "camera", "temporal", "backbone3d", "bev")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def build(seed: int = 0, **overrides) -> UniLIONBackbone:

@@ -11,16 +11,13 @@ import unilion.model.sparse_conv as sparse_conv
 from unilion.autograd.subm_conv import kernel_map_builds
 from unilion.model.unilion_backbone3d import TINY_CONFIG, UniLIONBackbone3D
 from unilion.model.unilion_block import VoxelMerging
-from unilion_model_cases import concat, is_sorted_unique, one_thread, sample
+from unilion_model_cases import concat, is_sorted_unique, sample
 
 SHAPE = TINY_CONFIG["sparse_shape"]
 DIM = TINY_CONFIG["dim"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(seed: int = 0, **overrides) -> UniLIONBackbone3D:

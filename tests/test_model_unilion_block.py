@@ -13,15 +13,12 @@ import unilion.autograd as ua
 import unilion.model.unilion_layer as unilion_layer
 from unilion.model.position_embedding import PositionEmbedding, normalized_positions
 from unilion.model.unilion_block import UniLIONBlock, VoxelMerging
-from unilion_model_cases import is_sorted_unique, one_thread, random_voxels
+from unilion_model_cases import is_sorted_unique, random_voxels
 
 SHAPE = (8, 30, 27)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class Identity(nn.Module):

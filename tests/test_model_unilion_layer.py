@@ -9,15 +9,12 @@ from torch import nn
 import unilion.autograd as ua
 from unilion.model.mamba import MambaBlock
 from unilion.model.unilion_layer import UniLIONLayer, build_operator, operator_names, register_operator
-from unilion_model_cases import one_thread, random_voxels
+from unilion_model_cases import random_voxels
 
 SHAPE = (8, 30, 27)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class CumSum(nn.Module):

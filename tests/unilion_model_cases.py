@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -46,15 +45,3 @@ def concat(*parts: ua.SparseVoxels) -> ua.SparseVoxels:
 def is_sorted_unique(voxels: ua.SparseVoxels) -> bool:
     keys = voxels.keys()
     return bool((keys[1:] > keys[:-1]).all())
-
-
-@contextlib.contextmanager
-def one_thread() -> Iterator[None]:
-    """Run with one torch thread: these tensors are small, and on a shared 2-core machine OpenMP fork/join
-    under contention costs far more than the work."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)

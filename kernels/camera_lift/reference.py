@@ -42,6 +42,13 @@ class LiftGrid(NamedTuple):
     spatial_shape: tuple[int, int, int]  # (Z, Y, X)
     weight_by_prob: bool
 
+    def candidate_buffers(self, pixels: int, dtype: torch.dtype, device: torch.device
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Uninitialised (keys int64, bins int32, weights ``dtype``) [pixels * k] that a kernel backend fills."""
+        q = pixels * self.k
+        return (torch.empty(q, dtype=torch.int64, device=device), torch.empty(q, dtype=torch.int32, device=device),
+                torch.empty(q, dtype=dtype, device=device))
+
 
 def top_k_bins(depth_probs: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """depth_probs [B, N, D, H, W] (finite) -> (bins int64 [Q], probabilities [Q]) of the kept candidates."""

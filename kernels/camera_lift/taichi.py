@@ -153,10 +153,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     batch, cams, depth_bins, height, width = depth_probs.shape
     pixels, channels = rows.shape
     device = rows.device
-    q = pixels * grid.k
-    keys = torch.empty(q, dtype=torch.int64, device=device)
-    bins = torch.empty(q, dtype=torch.int32, device=device)
-    weights = torch.empty(q, dtype=rows.dtype, device=device)
+    keys, bins, weights = grid.candidate_buffers(pixels, rows.dtype, device)
     z_size, y_size, x_size = grid.spatial_shape
     geometry = torch.tensor((grid.range_min, grid.voxel_size, (x_size, y_size, z_size)), dtype=torch.float64,
                             device=device)

@@ -260,10 +260,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     batch, cams, depth_bins, height, width = depth_probs.shape
     pixels, channels = rows.shape
     device = rows.device
-    q = pixels * grid.k
-    keys = torch.empty(q, dtype=torch.int64, device=device)
-    bins = torch.empty(q, dtype=torch.int32, device=device)
-    weights = torch.empty(q, dtype=rows.dtype, device=device)
+    keys, bins, weights = grid.candidate_buffers(pixels, rows.dtype, device)
     z_size, y_size, x_size = grid.spatial_shape
     shape_xyz = wp.vec3l(x_size, y_size, z_size)
     _launch_pixels(_candidates_kernel(grid.k, _scalar_name(rows.dtype)), pixels, 1,
@@ -282,7 +279,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
         starts, total = wc.exclusive_scan(counts)
         order = torch.empty(total, dtype=torch.int32, device=device)
         filled = torch.zeros(m, dtype=torch.int32, device=device)
-        wc.launch(group_by_voxel, q, [wc.arr(inverse), wc.arr(starts), wc.arr(filled), wc.arr(order)], rows)
+        wc.launch(group_by_voxel, keys.shape[0], [wc.arr(inverse), wc.arr(starts), wc.arr(filled), wc.arr(order)], rows)
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
         summed, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)

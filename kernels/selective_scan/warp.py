@@ -200,6 +200,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         bd = channel(c, batch, dim, batch_major)
         return wp.vec4i(bd[0], bd[1], k_lo, k_hi)
 
+    @wp.func(inline=True)
+    def offsets(item: wp.vec4i, dim: int, length: int, group_size: int, groups: int) -> wp.vec3i:
+        """-> (row b * dim + d, its first element in u/delta/z, its first row in Bt/Ct) of a work item."""
+        row = item[0] * dim + item[1]
+        return wp.vec3i(row, row * length, (item[0] * groups + item[1] // group_size) * length)
+
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
                      batch_major: int, use_softplus: int, save: int, parallel: int,
@@ -209,9 +215,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                      out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec)):
         # parallel: ``states`` holds every chunk's true start state (from ``carry_states``) and is read
         item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
-        row = item[0] * dim + item[1]
-        base = row * length
-        bc = (item[0] * groups + item[1] // group_size) * length
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        base = rows[1]
+        bc = rows[2]
         a = A[item[1]]
         dd = D[item[1]]
         db = bias[item[1]]
@@ -248,9 +255,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                    ends: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar)):
         """Parallel forward, pass 1: each (chunk, channel) runs its chunk from a zero state."""
         item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
-        row = item[0] * dim + item[1]
-        base = row * length
-        bc = (item[0] * groups + item[1] // group_size) * length
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        base = rows[1]
+        bc = rows[2]
         a = A[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
         t0 = item[2] * CHUNK
@@ -293,9 +301,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         """Parallel backward, pass 1: each (chunk, channel) runs the reverse recurrence of dL/dh over its
         chunk from a zero carry (it needs no states: dL/dh_t = exp(dt A) dL/dh_(t+1) + dy_t C_t)."""
         item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
-        row = item[0] * dim + item[1]
-        base = row * length
-        bc = (item[0] * groups + item[1] // group_size) * length
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        base = rows[1]
+        bc = rows[2]
         a = A[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
         t0 = item[2] * CHUNK
@@ -333,9 +342,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         # parallel: ``dlast`` holds the carry entering every chunk (from ``carry_states``); the dA, dD and
         # d(delta_bias) rows are per (channel, chunk)
         item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
-        row = item[0] * dim + item[1]
-        base = row * length
-        bc = (item[0] * groups + item[1] // group_size) * length
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        base = rows[1]
+        bc = rows[2]
         a = A[item[1]]
         dd = D[item[1]]
         db = bias[item[1]]
