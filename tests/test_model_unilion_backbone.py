@@ -1,10 +1,12 @@
-"""The whole UniLION backbone (``tiny`` config, 64x176 images) on procedural-world frames, on the CPU: forward and
-backward for L, LT, LC, LCT with one set of weights, gradients per module, an empty sample, the temporal memory
-inside the assembly (use, resets), camera voxels inside the camera frusta, output shape, seeded determinism."""
+"""The whole UniLION backbone on procedural-world frames: forward and backward for L, LT, LC, LCT with one set of
+weights, gradients per module, an empty sample, the temporal memory inside the assembly (use, resets), camera voxels
+inside the camera frusta, output shape, seeded determinism. ``tiny`` (64x176 images) on the CPU always; the paper
+configs (``paper_lc``: ResNet-50 at 256x704, ``paper_lct``: Swin-T at 384x1056) on CUDA where a GPU is present."""
 
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import pytest
 import torch
@@ -19,34 +21,78 @@ from unilion.data.world.lidar import LidarConfig
 from unilion.model.config import load_config
 from unilion.model.unilion_backbone import INPUT_SETS, UniLIONBackbone, normalize_inputs
 
-IMAGE_SIZE = (64, 176)
-OVERRIDES = {"camera": {"image_size": list(IMAGE_SIZE)}}
-# A sparse LiDAR (180 firings per revolution, no past sweeps: ~2k voxels) and small renders keep this fast.
-WORLD = SceneConfig(num_frames=4, num_sweeps=0, lidar=LidarConfig(azimuth_steps=180), camera=CameraConfig(176, 96))
 MODULES = ("lidar", "camera", "temporal", "backbone3d", "bev")
 
+
+class Setting(NamedTuple):
+    """A config on a device, with the image size the frames are cropped to and the world they come from."""
+
+    config: str
+    device: str
+    image_size: tuple[int, int]
+    world: SceneConfig
+
+    @property
+    def overrides(self) -> dict:
+        return {"camera": {"image_size": list(self.image_size)}}
+
+    @property
+    def exact(self) -> bool:
+        """Bitwise-reproducible runs: on the CPU. CUDA sums with atomics, whose order varies between runs."""
+        return self.device == "cpu"
+
+
+def paper(config: str) -> Setting:
+    height, width = load_config(config).camera.image_size
+    # 360 firings per revolution and no past sweeps (~1e4 voxels): the paper's network, a light frame
+    world = SceneConfig(num_frames=4, num_sweeps=0, lidar=LidarConfig(azimuth_steps=360),
+                        camera=CameraConfig(width, round(width * 9 / 16)))
+    return Setting(config, "cuda", (height, width), world)
+
+
+# A sparse LiDAR (180 firings per revolution, no past sweeps: ~2k voxels) and small renders keep tiny fast.
+TINY = Setting("tiny", "cpu", (64, 176), SceneConfig(num_frames=4, num_sweeps=0, lidar=LidarConfig(azimuth_steps=180),
+                                                    camera=CameraConfig(176, 96)))
+SETTINGS = [TINY] + ([paper("paper_lc"), paper("paper_lct")] if torch.cuda.is_available() else [])
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def build(seed: int = 0, **overrides) -> UniLIONBackbone:
+def build(setting: Setting = TINY, seed: int = 0, **overrides) -> UniLIONBackbone:
     torch.manual_seed(seed)
-    return UniLIONBackbone.from_config("tiny", {**OVERRIDES, **overrides})
+    return UniLIONBackbone.from_config(setting.config, {**setting.overrides, **overrides}).to(setting.device)
+
+
+@pytest.fixture(scope="module", params=SETTINGS, ids=lambda s: f"{s.config}-{s.device}")
+def setting(request: pytest.FixtureRequest) -> Setting:
+    return request.param
 
 
 @pytest.fixture(scope="module")
-def model() -> UniLIONBackbone:
-    return build()
+def model(setting: Setting) -> UniLIONBackbone:
+    return build(setting)
 
 
 @pytest.fixture(scope="module")
-def items() -> dict[str, list[DatasetItem]]:
-    """Dataset items (test-time augmentation: images resized / cropped to 64x176) of two scenes."""
-    aug = AugmentConfig(train=False, image=ImageAugConfig(final_size=IMAGE_SIZE))
-    first = DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=1, config=WORLD), aug)
+def items(setting: Setting) -> dict[str, list[DatasetItem]]:
+    """Dataset items (test-time augmentation: images resized / cropped to the setting's size) of two scenes."""
+    aug = AugmentConfig(train=False, image=ImageAugConfig(final_size=setting.image_size))
+    world = setting.world
+    first = DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=1, config=world), aug)
     other = DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=2,
-                                             config=dataclasses.replace(WORLD, num_frames=1)), aug)
-    return {"a": [first[i] for i in range(WORLD.num_frames)], "b": [other[0]]}
+                                             config=dataclasses.replace(world, num_frames=1)), aug)
+    return {"a": [first[i] for i in range(world.num_frames)], "b": [other[0]]}
+
+
+def batch_of(setting: Setting, *frames: DatasetItem) -> Batch:
+    return collate(list(frames)).to(setting.device)
+
+
+def assert_same(setting: Setting, actual: torch.Tensor, expected: torch.Tensor) -> None:
+    if setting.exact:
+        assert torch.equal(actual, expected)
+    else:
+        torch.testing.assert_close(actual, expected, rtol=1e-4, atol=1e-5)
 
 
 def without_points(item: DatasetItem) -> DatasetItem:
@@ -65,10 +111,10 @@ def grads_by_module(model: UniLIONBackbone) -> dict[str, str]:
     return out
 
 
-def test_input_sets_forward_backward_with_shared_weights(model, items):
+def test_input_sets_forward_backward_with_shared_weights(setting, model, items):
     """One model runs L, LT, LC, LCT; every module that takes part gets a gradient in every parameter; the
     camera encoder gets none without C and the temporal Linear none without T (zero on a frame without memory)."""
-    frames = [collate([it]) for it in items["a"][:2]]
+    frames = [batch_of(setting, it) for it in items["a"][:2]]
     model.train()
     weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "tracked" not in k}
     for inputs in INPUT_SETS:
@@ -93,22 +139,25 @@ def test_input_sets_forward_backward_with_shared_weights(model, items):
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
 
 
-def test_output_shape_matches_config(model, items):
-    config = load_config("tiny", OVERRIDES)
-    assert model.out_channels == config.bev.out_channels == 96 and model.bev_shape == config.bev_shape == (64, 64)
+def test_output_shape_matches_config(setting, model, items):
+    config = load_config(setting.config, setting.overrides)
+    assert model.out_channels == config.bev.out_channels and model.bev_shape == config.bev_shape
+    expected_bev, expected_xy = ((96, (64, 64)), (128, 128)) if setting.config == "tiny" else ((384, (180, 180)), (360, 360))
+    assert (config.bev.out_channels, config.bev_shape) == expected_bev
     model.eval()
     with torch.no_grad():
-        out = model(collate([items["a"][0]]), "L")
+        out = model(batch_of(setting, items["a"][0]), "L")
     assert out.bev.shape == (1, config.bev.out_channels, *config.bev_shape)
-    assert out.voxels.spatial_shape == (config.output_z, *config.grid.spatial_shape[1:]) == (2, 128, 128)
+    assert out.voxels.spatial_shape == (config.output_z, *config.grid.spatial_shape[1:])
+    assert config.grid.spatial_shape[1:] == expected_xy
     assert out.voxels.num_channels == config.dim
 
 
-def test_batch_with_an_empty_sample(model, items):
+def test_batch_with_an_empty_sample(setting, model, items):
     """Slot 1 has no LiDAR points: L gives it no voxels at all, LC / LCT camera (and temporal) voxels only;
     forward and backward run, and its memory slot stores what it had."""
     a = items["a"]
-    first, second = (collate([a[k], without_points(a[k])]) for k in (0, 1))
+    first, second = (batch_of(setting, a[k], without_points(a[k])) for k in (0, 1))
     assert int((second.points[:, 0] == 1).sum()) == 0
     model.train()
     model.reset_memory()
@@ -132,28 +181,28 @@ def test_batch_with_an_empty_sample(model, items):
     model.zero_grad(set_to_none=True)
 
 
-def test_temporal_memory_is_used_and_resets(model, items):
+def test_temporal_memory_is_used_and_resets(setting, model, items):
     a, b = items["a"], items["b"]
     model.eval()
     model.reset_memory()
     with torch.no_grad():
-        out0 = model(collate([a[0]]), "LT")
+        out0 = model(batch_of(setting, a[0]), "LT")
         assert out0.temporal_used.tolist() == [False] and out0.counts["temporal"] == 0
         stored = model.temporal.slot(0)
         assert stored.world_xyz.shape[0] == out0.counts["merged"]  # the merged input is stored
         assert not stored.features.requires_grad
 
-        out1 = model(collate([a[1]]), "LT")
+        out1 = model(batch_of(setting, a[1]), "LT")
         assert out1.temporal_used.tolist() == [True]
         assert 0.5 * out0.counts["merged"] < out1.counts["temporal"] <= out0.counts["merged"]
         assert out1.counts["merged"] < out1.counts["lidar"] + out1.counts["temporal"]  # aligned sites coincide
-        plain = model(collate([a[1]]), "L")  # L neither reads nor writes the memory
+        plain = model(batch_of(setting, a[1]), "L")  # L neither reads nor writes the memory
         assert model.temporal.slot(0).timestamp == int(a[1].frame.sample.timestamp)
         assert not torch.allclose(plain.bev, out1.bev)
 
-        assert model(collate([b[0]]), "LT").temporal_used.tolist() == [False]  # a new scene in the slot
-        assert model(collate([a[2]]), "LT").temporal_used.tolist() == [False]  # and back: reset again
-        late = collate([a[3]])
+        assert model(batch_of(setting, b[0]), "LT").temporal_used.tolist() == [False]  # a new scene in the slot
+        assert model(batch_of(setting, a[2]), "LT").temporal_used.tolist() == [False]  # and back: reset again
+        late = batch_of(setting, a[3])
         late.timestamp = late.timestamp + 2_500_000  # 3 s after frame 2
         out = model(late, "LT")
         assert out.temporal_used.tolist() == [False] and out.counts["temporal"] == 0
@@ -184,18 +233,19 @@ def camera_hits(batch: Batch, centres: torch.Tensor, depth_range: tuple[float, f
 
 
 @pytest.fixture(scope="module")
-def augmented_item() -> DatasetItem:
+def augmented_item(setting: Setting) -> DatasetItem:
     """Frame 1 of scene "a" with train-time augmentation: BEV rotation / scale / flip (bda) and per-camera image
     resize / crop / flip / rotation."""
-    aug = AugmentConfig(train=True, image=ImageAugConfig(final_size=IMAGE_SIZE))
-    return DrivingDataset(ProceduralDataset(None, "train", num_scenes=1, first_seed=1, config=WORLD), aug, seed=5)[1]
+    aug = AugmentConfig(train=True, image=ImageAugConfig(final_size=setting.image_size))
+    dataset = ProceduralDataset(None, "train", num_scenes=1, first_seed=1, config=setting.world)
+    return DrivingDataset(dataset, aug, seed=5)[1]
 
 
 @pytest.mark.parametrize("augmented", [False, True])
-def test_camera_branch_contributes_voxels_where_the_cameras_see(model, items, augmented_item, augmented):
-    batch = collate([augmented_item if augmented else items["a"][1]])
+def test_camera_branch_contributes_voxels_where_the_cameras_see(setting, model, items, augmented_item, augmented):
+    batch = batch_of(setting, augmented_item if augmented else items["a"][1])
     if augmented:
-        assert not torch.allclose(batch.bda[0], torch.eye(4, dtype=torch.float64))
+        assert not torch.allclose(batch.bda[0].cpu(), torch.eye(4, dtype=torch.float64))
     model.eval()
     with torch.no_grad():
         out = model(batch, "LC")
@@ -216,23 +266,24 @@ def test_camera_branch_contributes_voxels_where_the_cameras_see(model, items, au
     assert not lidar_hits.any(1).all()
 
 
-def test_same_seed_same_output(items):
-    batch = collate([items["a"][1]])
-    first, second = build(seed=3), build(seed=3)
+def test_same_seed_same_output(setting, items):
+    batch = batch_of(setting, items["a"][1])
+    first, second = build(setting, seed=3), build(setting, seed=3)
     assert all(torch.equal(v, second.state_dict()[k]) for k, v in first.state_dict().items())
     outs = []
     for m in (first, second):
         m.train()
         torch.manual_seed(11)  # drop path
         outs.append(m(batch, "LC").bev)
-    assert torch.equal(outs[0], outs[1])
-    other = build(seed=4)
+    assert_same(setting, outs[1], outs[0])
+    del second
+    other = build(setting, seed=4)
     assert not torch.equal(other.state_dict()["lidar.pfn_layers.0.linear.weight"],
                            first.state_dict()["lidar.pfn_layers.0.linear.weight"])
 
 
-def test_block_checkpointing_gives_the_same_output_and_gradients(model, items, monkeypatch):
-    batch = collate([items["a"][1]])
+def test_block_checkpointing_gives_the_same_output_and_gradients(setting, model, items, monkeypatch):
+    batch = batch_of(setting, items["a"][1])
     model.train()
     calls = []
     real = torch.utils.checkpoint.checkpoint
@@ -250,10 +301,11 @@ def test_block_checkpointing_gives_the_same_output_and_gradients(model, items, m
     model.zero_grad(set_to_none=True)
     (bev0, grads0), (bev1, grads1) = results
     assert len(calls) == model.backbone3d.num_blocks  # only the checkpointed run, once per block
-    assert torch.equal(bev0, bev1)
+    assert_same(setting, bev1, bev0)
     assert grads0.keys() == grads1.keys() and any(n.startswith("backbone3d.blocks.") for n in grads1)
     for name in grads0:
-        torch.testing.assert_close(grads1[name], grads0[name], rtol=1e-4, atol=1e-6, msg=name)
+        tol = {} if setting.exact else {"rtol": 1e-3, "atol": 1e-5}
+        torch.testing.assert_close(grads1[name], grads0[name], **({"rtol": 1e-4, "atol": 1e-6} | tol), msg=name)
 
 
 def test_input_set_names_and_missing_branches():
