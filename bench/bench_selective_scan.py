@@ -96,10 +96,20 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     args = (u, delta, A, B.unsqueeze(1).contiguous(), C.unsqueeze(1).contiguous(), D, z, bias, True)
     grad = torch.randn_like(u)
     calls: dict[str, dict[str, Callable[[], None]]] = {}
+    first = None
     for name in plans:
-        chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if name == "seq" else map(int, name.split("x"))
-        plan = warp_scan.Plan(name != "seq", chunk, sub)
-        saved = warp_scan.forward(*args, True, plan)[2]
+        fast = name.endswith("f")  # fast math (CUDA)
+        spec = name.removesuffix("f")
+        chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
+        plan = warp_scan.Plan(spec != "seq", chunk, sub, fast)
+        out, _, saved = warp_scan.forward(*args, True, plan)
+        grads = warp_scan.backward(grad, None, *args, saved, plan)
+        if first is None:
+            first = (name, out, grads)
+        else:  # agreement with the first plan: max |difference| / max |value|, output and every gradient
+            errors = [float((x - y).abs().max() / y.abs().max().clamp(min=1e-30))
+                      for x, y in zip((out, *grads), (first[1], *first[2])) if x is not None]
+            print(f"warp[{name}] vs warp[{first[0]}]: max relative difference {max(errors):.2e}", flush=True)
         calls[f"warp[{name}]"] = {
             "forward": functools.partial(warp_scan.forward, *args, False, plan),
             "fwd+bwd": lambda plan=plan: warp_scan.backward(grad, None, *args, warp_scan.forward(*args, True, plan)[2], plan),
@@ -116,7 +126,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16", "float64"])
-    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB|seq")
+    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[f]|seq",
+                        help="Warp schedules timed alone (f: CUDA fast math)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape

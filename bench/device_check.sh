@@ -22,7 +22,7 @@ scan_backends=${SCAN_BACKENDS:-warp taichi reference}
 for name in $steps; do  # in the order given
   case $name in
     tests) step tests "${TESTS_TIMEOUT:-400}" python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-} ;;
-    scan) step scan 240 bash -c "python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 \
+    scan) step scan "${SCAN_TIMEOUT:-400}" bash -c "python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 \
       --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 &&
       python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 \
       --backends $scan_backends --repeat 7 --warmup 2" ;;

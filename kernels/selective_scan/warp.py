@@ -54,6 +54,7 @@ class Plan:
     parallel: bool
     chunk: int
     sub: int
+    fast_math: bool = False  # CUDA: compile with fast math (exp as one ex2.approx; no effect on the CPU)
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -71,11 +72,12 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 
 
 @functools.cache
-def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int
-             ) -> types.SimpleNamespace:
+def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
+             fast_math: bool = False) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
-    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths."""
+    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, and
+    fast math (CUDA)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -88,6 +90,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     options = {"enable_backward": False, "max_unroll": max(16, n)}
     if not cuda:
         options["cpu_compiler_flags"] = _CPU_FLAGS
+    elif fast_math:
+        options["fast_math"] = True
     one = scalar(1.0)
     zero = scalar(0.0)
 
@@ -498,7 +502,8 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
     tiled = cuda and (dim // groups) % BLOCK == 0
-    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub)
+    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
+                  cuda and plan.fast_math)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
