@@ -10,7 +10,9 @@ import numpy as np
 from ..classes import CAMERA_NAMES
 from . import materials as mat
 from .prisms import Prisms
-from .raycast import FACE_END, FACE_SIDE, FACE_TOP, cast_fans
+from .ground_tables import GroundTables
+from .raycast import (FACE_END, FACE_SIDE, FACE_TOP, RENDERERS, Hits, fan_pairs, ground_distance,
+                      resolve_fans_numpy)
 from .town import Town
 
 NOMINAL_SIZE = (1600, 900)
@@ -54,65 +56,118 @@ def camera_rig(config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     return k, t
 
 
+@dataclass(frozen=True)
+class CameraRays:
+    """The rig's rays, fixed to the ego (computed once per scene). Per camera i, pixel column u casts a vertical
+    fan: ``atan_x[i, u]`` is its angle right of the optical axis, ``norm[i, u]`` = √(1 + x_c²) turns horizontal
+    distance into camera depth, ``slope[i, u, v]`` is row v's dz/ds; ``sky`` is the uint8 image [6, W, H, 3]
+    (column-major like the fans) where rays meet nothing; ``max_s`` the horizontal reach of the far plane."""
+
+    atan_x: np.ndarray  # float64 [6, W]
+    norm: np.ndarray    # float64 [6, W]
+    slope: np.ndarray   # float64 [6, W, H]
+    sky: np.ndarray     # uint8 [6, W, H, 3]
+    max_s: np.ndarray   # float64 [6]
+
+    @staticmethod
+    def of(intrinsics: np.ndarray, config: CameraConfig) -> CameraRays:
+        """The rays of cameras ``intrinsics`` [6, 3, 3] at ``config``'s size."""
+        w, h = config.width, config.height
+        atan_x, norm, slope, sky, max_s = [], [], [], [], []
+        for i in range(intrinsics.shape[0]):
+            fx, fy, cx, cy = intrinsics[i, 0, 0], intrinsics[i, 1, 1], intrinsics[i, 0, 2], intrinsics[i, 1, 2]
+            xc = (np.arange(w) - cx) / fx
+            yc = (np.arange(h) - cy) / fy
+            n = np.sqrt(1 + xc ** 2)
+            k = -yc[None, :] / n[:, None]                                  # [W, H]
+            sky_t = np.clip(np.arctan(k) / 0.6, 0.0, 1.0)[..., None]
+            colour = mat.SKY_HORIZON * (1 - sky_t) + mat.SKY_ZENITH * sky_t
+            atan_x.append(np.arctan(xc))
+            norm.append(n)
+            slope.append(k)
+            sky.append(np.clip(colour, 0, 255).astype(np.uint8))
+            max_s.append(config.far * n.max())
+        return CameraRays(np.stack(atan_x), np.stack(norm), np.stack(slope), np.stack(sky), np.array(max_s))
+
+
 def render_cameras(town: Town, prisms: Prisms, rgb: np.ndarray, style: np.ndarray, ego2global: np.ndarray,
-                   intrinsics: np.ndarray, cam2ego: np.ndarray, config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+                   intrinsics: np.ndarray, cam2ego: np.ndarray, config: CameraConfig, renderer: str = "numpy",
+                   rays: CameraRays | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Render all cameras. ``rgb`` [N, 3] colours the prisms, ``style`` [N] (``materials.STYLE_*``) adds
     building windows or vehicle glass. Returns images uint8 [6, H, W, 3] and depth float32 [6, H, W] (camera z in
-    metres, inf where the ray meets nothing before the far plane)."""
-    w, h = config.width, config.height
-    images = np.zeros((6, h, w, 3), np.uint8)
-    depth = np.zeros((6, h, w), np.float32)
-    surface_rgb, paint_rgb = mat.ground_rgb_table()
+    metres, inf where the ray meets nothing before the far plane). ``renderer``: ``raycast.RENDERERS`` (the
+    backends agree bit for bit); ``rays``: ``CameraRays.of(intrinsics, config)``, precomputed."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer: expected one of {RENDERERS}, got {renderer!r}")
+    rays = CameraRays.of(intrinsics, config) if rays is None else rays
+    origin = np.empty((6, 3))
+    azimuth = np.empty((6, config.width))
     for i in range(6):
         cam2global = ego2global @ cam2ego[i]
-        origin = cam2global[:3, 3]
+        origin[i] = cam2global[:3, 3]
         fwd = cam2global[:3, 2]
-        yaw = np.arctan2(fwd[1], fwd[0])
-        fx, fy, cx, cy = intrinsics[i, 0, 0], intrinsics[i, 1, 1], intrinsics[i, 0, 2], intrinsics[i, 1, 2]
-        xc = (np.arange(w) - cx) / fx
-        yc = (np.arange(h) - cy) / fy
-        norm = np.sqrt(1 + xc ** 2)
-        azimuth = yaw - np.arctan(xc)
-        slope = -yc[None, :] / norm[:, None]                                  # [W, H]
-        hits = cast_fans(origin, azimuth, slope, prisms, config.far * norm.max())
-        s = hits.s
-        z_cam = s / norm[:, None]
-        s = np.where(z_cam <= config.far, s, np.inf)
-        s_fin = np.where(np.isfinite(s), s, 0.0)
-        hx = origin[0] + np.cos(azimuth)[:, None] * s_fin
-        hy = origin[1] + np.sin(azimuth)[:, None] * s_fin
-        hz = origin[2] + slope * s_fin
-
-        elevation = np.arctan(slope)
-        sky_t = np.clip(elevation / 0.6, 0.0, 1.0)[..., None]
-        colour = mat.SKY_HORIZON * (1 - sky_t) + mat.SKY_ZENITH * sky_t
-
-        ground = hits.ground & np.isfinite(s)
-        if ground.any():
-            g = town.ground(hx[ground], hy[ground])
-            base = np.where((g.paint > 0)[:, None], paint_rgb[g.paint], surface_rgb[g.surface])
-            colour[ground] = base * _texture(hx[ground], hy[ground])[:, None]
-
-        solid = (hits.prism >= 0) & np.isfinite(s)
-        if solid.any():
-            p, face = hits.prism[solid], hits.face[solid]
-            shade = _SHADE_TABLE[face]
-            base = rgb[p] * shade[:, None]
-            z = hz[solid]
-            height = prisms.z1[p]
-            is_building = style[p] == mat.STYLE_BUILDING
-            along = np.where(face == FACE_END, hy[solid], hx[solid])
-            floor_z = _frac(z / 3.2)
-            bay = _frac(along / 4.0)
-            window = (is_building & (face != FACE_TOP) & (floor_z > 0.31) & (floor_z < 0.72)
-                      & (bay > 0.3) & (bay < 0.75))
-            glass = ((style[p] == mat.STYLE_VEHICLE) & (face != FACE_TOP) & (z > 0.55 * height)
-                     & (z < 0.9 * height))
-            base[window | glass] = mat.GLASS_RGB
-            colour[solid] = base
-        images[i] = np.clip(colour, 0, 255).astype(np.uint8).transpose(1, 0, 2)
-        depth[i] = np.where(np.isfinite(s), z_cam, np.inf).T
+        azimuth[i] = np.arctan2(fwd[1], fwd[0]) - rays.atan_x[i]
+    pairs = [fan_pairs(origin[i, :2], azimuth[i], prisms, float(rays.max_s[i])) for i in range(6)]
+    if renderer == "warp":
+        from .camera_warp import shade_cameras
+        return shade_cameras(town, prisms, rgb, style, origin, azimuth, pairs, rays, config.far)
+    images = np.empty((6, config.height, config.width, 3), np.uint8)
+    depth = np.empty((6, config.height, config.width), np.float32)
+    for i in range(6):
+        hits = resolve_fans_numpy(origin[i, 2], rays.slope[i], ground_distance(origin[i, 2], rays.slope[i],
+                                  float(rays.max_s[i])), pairs[i], prisms)
+        image, depth_wh = _shade(town, prisms, rgb, style, origin[i], azimuth[i], hits, rays, i, config.far)
+        images[i] = image.transpose(1, 0, 2)
+        depth[i] = depth_wh.T
     return images, depth
+
+
+def _shade(town: Town, prisms: Prisms, rgb: np.ndarray, style: np.ndarray, origin: np.ndarray,
+           azimuth: np.ndarray, hits: Hits, rays: CameraRays, i: int, far: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera ``i``'s image uint8 [W, H, 3] and depth float32 [W, H] (column-major, as the fans) from its hits:
+    ground texture and paint, shaded prism faces with windows and glass, sky where nothing is hit."""
+    n_h = hits.s.shape[1]
+    z_cam = hits.s / rays.norm[i][:, None]
+    hit = z_cam <= far                                                 # False for inf
+    idx = np.flatnonzero(hit)
+    s = hits.s.ravel()[idx]
+    col = idx // n_h
+    hx = origin[0] + np.cos(azimuth)[col] * s
+    hy = origin[1] + np.sin(azimuth)[col] * s
+    hz = origin[2] + rays.slope[i].ravel()[idx] * s
+    prism = hits.prism.ravel()[idx]
+    colour = np.empty((idx.size, 3))
+
+    ground = np.flatnonzero(prism < 0)
+    if ground.size:
+        gx, gy = hx[ground], hy[ground]
+        code = GroundTables.of(town).code(gx, gy)
+        surface_rgb, paint_rgb = mat.ground_rgb_table()
+        paint = (code >> 2) & 3
+        base = np.where((paint > 0)[:, None], paint_rgb[paint], surface_rgb[code & 3])
+        colour[ground] = base * _texture(gx, gy)[:, None]
+
+    solid = np.flatnonzero(prism >= 0)
+    if solid.size:
+        p, face = prism[solid], hits.face.ravel()[idx[solid]]
+        base = rgb[p] * _SHADE_TABLE[face][:, None]
+        z = hz[solid]
+        height = prisms.z1[p]
+        st = style[p]
+        wall = face != FACE_TOP
+        along = np.where(face == FACE_END, hy[solid], hx[solid])
+        floor_z = _frac(z / 3.2)
+        bay = _frac(along / 4.0)
+        window = ((st == mat.STYLE_BUILDING) & wall & (floor_z > 0.31) & (floor_z < 0.72) & (bay > 0.3)
+                  & (bay < 0.75))
+        glass = (st == mat.STYLE_VEHICLE) & wall & (z > 0.55 * height) & (z < 0.9 * height)
+        base[window | glass] = mat.GLASS_RGB
+        colour[solid] = base
+    image = rays.sky[i].copy()
+    image.reshape(-1, 3)[idx] = np.clip(colour, 0, 255).astype(np.uint8)
+    depth = np.full(z_cam.shape, np.inf, np.float32)
+    depth.ravel()[idx] = z_cam.ravel()[idx]
+    return image, depth
 
 
 def _frac(a: np.ndarray) -> np.ndarray:

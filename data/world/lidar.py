@@ -9,6 +9,7 @@ import numpy as np
 from .prisms import Prisms
 from .raycast import cast_fans
 from .town import Town
+from .ground_tables import GroundTables
 from .materials import ground_intensity_table
 
 
@@ -27,40 +28,42 @@ class LidarConfig:
 
 
 def render_sweep(town: Town, prisms: Prisms, intensity: np.ndarray, lidar2global: np.ndarray,
-                 rng: np.random.Generator, config: LidarConfig) -> tuple[np.ndarray, np.ndarray]:
+                 rng: np.random.Generator, config: LidarConfig, renderer: str = "numpy") -> tuple[np.ndarray, np.ndarray]:
     """One revolution from the pose ``lidar2global`` (level, z above the ground). ``intensity`` [N] is each
     prism's reflectivity. Returns points float32 [P, 4] (x, y, z, intensity) in this LiDAR's frame and the
-    index of the prism each point hit (int64 [P], -1 for the ground)."""
+    index of the prism each point hit (int64 [P], -1 for the ground). ``renderer``: the ray-cast backend
+    (``raycast.RENDERERS``; bit-identical results)."""
     origin = lidar2global[:3, 3]
     yaw = np.arctan2(lidar2global[1, 0], lidar2global[0, 0])
     phi = (np.arange(config.azimuth_steps) + rng.random()) * (2 * np.pi / config.azimuth_steps) - np.pi
     slope = np.tan(np.deg2rad(np.linspace(*config.elevation_deg, config.beams)))
-    hits = cast_fans(origin, phi + yaw, slope, prisms, config.max_range)
+    hits = cast_fans(origin, phi + yaw, slope, prisms, config.max_range, renderer)
 
     r_scale = np.sqrt(1 + slope ** 2)[None]
     rng_m = hits.s * r_scale
     keep = (rng_m <= config.max_range) & (rng.random(hits.s.shape) >= config.dropout)
-    a_idx, k_idx = np.nonzero(keep)
-    s = hits.s[a_idx, k_idx]
-    r = rng_m[a_idx, k_idx]
+    flat = np.flatnonzero(keep)
+    a_idx, k_idx = np.divmod(flat, config.beams)
+    s = hits.s.ravel()[flat]
+    r = rng_m.ravel()[flat]
     noise = np.clip(rng.standard_normal(r.size, dtype=np.float32) * config.noise_m, -2 * config.noise_m,
                     2 * config.noise_m)
     s = s * (r + noise) / r
-    xyz = np.stack([s * np.cos(phi[a_idx]), s * np.sin(phi[a_idx]), s * slope[k_idx]], axis=1)
+    points = np.empty((r.size, 4), np.float32)
+    sx, sy = s * np.cos(phi)[a_idx], s * np.sin(phi)[a_idx]
+    points[:, 0], points[:, 1], points[:, 2] = sx, sy, s * slope[k_idx]
 
-    prism = hits.prism[a_idx, k_idx]
-    base = np.zeros(r.size)
-    on_ground = prism < 0
-    if on_ground.any():
-        g = xyz[on_ground]
-        gx = origin[0] + np.cos(yaw) * g[:, 0] - np.sin(yaw) * g[:, 1]
-        gy = origin[1] + np.sin(yaw) * g[:, 0] + np.cos(yaw) * g[:, 1]
-        ground = town.ground(gx, gy)
+    prism = hits.prism.ravel()[flat]
+    on_ground = np.flatnonzero(prism < 0)
+    base = np.append(intensity, 0.0)[prism]  # ground rows (index -1: the appended 0) are set below
+    if on_ground.size:
+        gx, gy = sx[on_ground], sy[on_ground]
+        code = GroundTables.of(town).code(origin[0] + np.cos(yaw) * gx - np.sin(yaw) * gy,
+                                          origin[1] + np.sin(yaw) * gx + np.cos(yaw) * gy)
         surface_i, paint_i = ground_intensity_table()
-        base[on_ground] = np.where(ground.paint > 0, paint_i[ground.paint], surface_i[ground.surface])
-    base[~on_ground] = intensity[prism[~on_ground]]
+        paint = (code >> 2) & 3
+        base[on_ground] = np.where(paint > 0, paint_i[paint], surface_i[code & 3])
     jitter = rng.random((2, r.size), dtype=np.float32)
     value = base * (1.0 - 0.3 * r / config.max_range) * (0.8 + 0.4 * jitter[0]) + 3.0 * (jitter[1] - 0.5)
-    value = np.clip(np.round(value), 0, 255)
-    points = np.concatenate([xyz, value[:, None]], axis=1).astype(np.float32)
+    points[:, 3] = np.clip(np.round(value), 0, 255)
     return points, prism

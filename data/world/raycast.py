@@ -16,6 +16,8 @@ import numpy as np
 from .prisms import Prisms
 
 FACE_END, FACE_SIDE, FACE_TOP = 0, 1, 2  # wall across the heading (±l/2), wall along it (±w/2), roof
+RENDERERS = ("numpy", "warp")
+"""Ray-cast backends; both give bit-identical results."""
 
 
 @dataclass
@@ -33,41 +35,91 @@ class Hits:
         return (self.prism < 0) & np.isfinite(self.s)
 
 
-def cast_fans(origin: np.ndarray, azimuth: np.ndarray, slope: np.ndarray, prisms: Prisms, max_s: float) -> Hits:
-    """Cast rays from ``origin`` (global xyz, z > 0 above the ground) with horizontal directions ``azimuth``
-    [A] (radians from +x, global) and slopes ``slope`` [A, K] or [K] (dz/ds). Hits beyond horizontal
-    distance ``max_s`` are dropped. Prisms containing the origin are ignored."""
-    azimuth = np.asarray(azimuth, dtype=np.float64)
-    slope = np.broadcast_to(np.asarray(slope, dtype=np.float64), (azimuth.size, np.shape(slope)[-1]))
-    n_a, n_k = slope.shape
-    oz = float(origin[2])
+@dataclass
+class FanPairs:
+    """The (direction, prism) pairs of a fan cast whose horizontal ray enters the prism's footprint ahead of
+    the origin and within ``max_s``, grouped by direction (stable: within a direction, in candidate order),
+    with the BEV entry / exit distances and the entry wall's face code. Pairs of direction a are rows
+    ``offsets[a]:offsets[a + 1]``."""
+
+    direction: np.ndarray  # int64 [P], non-decreasing
+    prism: np.ndarray      # int64 [P]
+    s_in: np.ndarray       # float64 [P]
+    s_out: np.ndarray      # float64 [P]
+    face: np.ndarray       # int8 [P] FACE_END / FACE_SIDE
+    offsets: np.ndarray    # int64 [A + 1]
+
+
+def fan_pairs(origin_xy: np.ndarray, azimuth: np.ndarray, prisms: Prisms, max_s: float) -> FanPairs:
+    """The pairs of rays in directions ``azimuth`` [A] (radians from +x) from ``origin_xy`` [2]; prisms
+    containing the origin are ignored."""
+    pair_az, pair_prism = _candidate_pairs(origin_xy, azimuth, prisms, max_s)
+    s_in, s_out, face = _slab(origin_xy, azimuth[pair_az], prisms.select(pair_prism))
+    ok = (s_in < s_out) & (s_in > 0) & (s_in < max_s)
+    order = np.flatnonzero(ok)
+    order = order[np.argsort(pair_az[order], kind="stable")]
+    direction = pair_az[order]
+    offsets = np.zeros(azimuth.size + 1, np.int64)
+    np.cumsum(np.bincount(direction, minlength=azimuth.size), out=offsets[1:])
+    return FanPairs(direction=direction, prism=pair_prism[order], s_in=s_in[order], s_out=s_out[order],
+                    face=face[order], offsets=offsets)
+
+
+def ground_distance(oz: float, slope: np.ndarray, max_s: float) -> np.ndarray:
+    """float64, ``slope``'s shape: horizontal distance at which rays of ``slope`` from height ``oz`` meet the
+    ground (inf: upward, level, or beyond ``max_s``)."""
     with np.errstate(divide="ignore"):
         s_ground = np.where(slope < 0, oz / -slope, np.inf)
-    best = np.where(s_ground <= max_s, s_ground, np.inf).ravel()
-    prism_of = np.full(n_a * n_k, -1, np.int64)
-    face_of = np.full(n_a * n_k, -1, np.int8)
+    return np.where(s_ground <= max_s, s_ground, np.inf)
 
-    pair_az, pair_prism = _candidate_pairs(origin[:2], azimuth, prisms, max_s)
-    if pair_az.size:
-        s_in, s_out, face = _slab(origin[:2], azimuth[pair_az], prisms.select(pair_prism))
-        ok = (s_in < s_out) & (s_in > 0) & (s_in < max_s)
-        pair_az, pair_prism, s_in, s_out, face = pair_az[ok], pair_prism[ok], s_in[ok], s_out[ok], face[ok]
-        k = slope[pair_az]                                    # [P, K]
-        z_in = oz + k * s_in[:, None]
-        z0, z1 = prisms.z0[pair_prism][:, None], prisms.z1[pair_prism][:, None]
-        wall = (z_in >= z0) & (z_in <= z1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_top = (z1 - oz) / k
-        roof = (z_in > z1) & (k < 0) & (s_top <= s_out[:, None])
-        s_hit = np.where(wall, s_in[:, None], np.where(roof, s_top, np.inf))
-        hit_face = np.where(wall, face[:, None], FACE_TOP).astype(np.int8)
-        key = (pair_az[:, None] * n_k + np.arange(n_k)[None]).ravel()
-        s_hit = s_hit.ravel()
-        np.minimum.at(best, key, s_hit)
-        win = np.isfinite(s_hit) & (s_hit == best[key])
-        prism_of[key[win]] = np.repeat(pair_prism, n_k)[win]
-        face_of[key[win]] = hit_face.ravel()[win]
-    return Hits(s=best.reshape(n_a, n_k), prism=prism_of.reshape(n_a, n_k), face=face_of.reshape(n_a, n_k))
+
+def cast_fans(origin: np.ndarray, azimuth: np.ndarray, slope: np.ndarray, prisms: Prisms, max_s: float,
+              renderer: str = "numpy") -> Hits:
+    """Cast rays from ``origin`` (global xyz, z > 0 above the ground) with horizontal directions ``azimuth``
+    [A] (radians from +x, global) and slopes ``slope`` [A, K] or [K] (dz/ds). Hits beyond horizontal
+    distance ``max_s`` are dropped. Prisms containing the origin are ignored. ``renderer`` 'numpy' or 'warp'
+    (bit-identical results)."""
+    azimuth = np.asarray(azimuth, dtype=np.float64)
+    slope = np.broadcast_to(np.asarray(slope, dtype=np.float64), (azimuth.size, np.shape(slope)[-1]))
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer: expected one of {RENDERERS}, got {renderer!r}")
+    pairs = fan_pairs(np.asarray(origin[:2], np.float64), azimuth, prisms, max_s)
+    if renderer == "warp":
+        from .raycast_warp import resolve_fans
+        return resolve_fans(float(origin[2]), slope, max_s, pairs, prisms)
+    return resolve_fans_numpy(float(origin[2]), slope, ground_distance(float(origin[2]), slope, max_s), pairs,
+                              prisms)
+
+
+def resolve_fans_numpy(oz: float, slope: np.ndarray, s_ground: np.ndarray, pairs: FanPairs,
+                       prisms: Prisms) -> Hits:
+    """First hits of the fans [A, K] (``slope`` float64 [A, K], ground distances ``s_ground`` [A, K]) given
+    their pairs: each pair hits the prism's entry wall where the ray's height there lies in z0..z1, else its
+    roof if the ray descends onto it before the exit; the nearest hit wins (ties: the ground loses, and among
+    prisms the later pair wins)."""
+    n_a, n_k = slope.shape
+    best = s_ground.copy()
+    prism_of = np.full((n_a, n_k), -1, np.int64)
+    face_of = np.full((n_a, n_k), -1, np.int8)
+    if pairs.direction.size == 0:
+        return Hits(s=best, prism=prism_of, face=face_of)
+    pair_az, pair_prism, s_in, s_out = pairs.direction, pairs.prism, pairs.s_in, pairs.s_out
+    k = slope[pair_az]                                    # [P, K]
+    z_in = oz + k * s_in[:, None]
+    z0, z1 = prisms.z0[pair_prism][:, None], prisms.z1[pair_prism][:, None]
+    wall = (z_in >= z0) & (z_in <= z1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_top = (z1 - oz) / k
+    roof = (z_in > z1) & (k < 0) & (s_top <= s_out[:, None])
+    s_hit = np.where(wall, s_in[:, None], np.where(roof, s_top, np.inf))
+    starts = pairs.offsets[:-1]
+    has = np.flatnonzero(pairs.offsets[1:] > starts)
+    best[has] = np.minimum(best[has], np.minimum.reduceat(s_hit, starts[has], axis=0))
+    win_p, win_k = np.nonzero(np.isfinite(s_hit) & (s_hit == best[pair_az]))
+    # assignment in pair order: for repeated (direction, slope) the later pair's value stays
+    prism_of[pair_az[win_p], win_k] = pair_prism[win_p]
+    face_of[pair_az[win_p], win_k] = np.where(wall[win_p, win_k], pairs.face[win_p], FACE_TOP)
+    return Hits(s=best, prism=prism_of, face=face_of)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:

@@ -14,16 +14,18 @@ from ..schema import MAX_SWEEPS, Sample
 from . import ground_truth as gt
 from . import materials as mat
 from .agents import AgentCounts, spawn_agents
-from .camera import CameraConfig, camera_rig, render_cameras
+from .camera import CameraConfig, CameraRays, camera_rig, render_cameras
 from .ego import EGO_CENTER_AHEAD, EGO_SIZE, lidar2ego, plan_ego
 from .poses import pose_matrix, rigid_inverse
 from .lidar import LidarConfig, render_sweep
 from .paths import DS, resample_polyline
 from .prisms import Prisms
+from .raycast import RENDERERS
 from .sweeps import Sweep, assemble_points
 from .town import BUILDING, Town
 from .traffic import DT, simulate
 
+DEFAULT_RENDERER = "warp"     # chosen by measurement (bench/bench_world_render.py, bench/RESULTS.md)
 STEPS_PER_FRAME = 10          # 20 Hz sweeps, 2 Hz key frames
 BASE_TIMESTAMP = 1_600_000_000_000_000  # µs
 
@@ -31,7 +33,9 @@ BASE_TIMESTAMP = 1_600_000_000_000_000  # µs
 @dataclass(frozen=True)
 class SceneConfig:
     """What a scene renders: key frames, past sweeps per key frame (≤ 10), sensors, agents, and the
-    half-size in metres (LiDAR frame, BEV) of the square inside which objects are annotated."""
+    half-size in metres (LiDAR frame, BEV) of the square inside which objects are annotated. ``renderer`` picks
+    the ray-cast / camera backend (``raycast.RENDERERS``: 'warp' is the faster on the CPU, see bench/RESULTS.md);
+    the backends render bit-identical scenes, so it is not part of the cache key (``cache_key_fields``)."""
 
     num_frames: int = 40
     num_sweeps: int = MAX_SWEEPS
@@ -39,6 +43,17 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     agents: AgentCounts = field(default_factory=AgentCounts)
     annotation_range: float = 60.0
+    renderer: str = DEFAULT_RENDERER
+
+    def __post_init__(self) -> None:
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer: expected one of {RENDERERS}, got {self.renderer!r}")
+
+    def cache_key_fields(self) -> dict:
+        """The fields that determine the rendered output (all but ``renderer``), as a dict."""
+        doc = dataclasses.asdict(self)
+        del doc["renderer"]
+        return doc
 
 
 def scene_id_of(seed: int) -> str:
@@ -117,10 +132,12 @@ def render_scene(seed: int, config: SceneConfig = SceneConfig()) -> RenderedScen
 
     sweeps: dict[int, Sweep] = {}
     for n in sorted({n for fs in frame_sweeps for n in fs}):
-        pts, _ = render_sweep(town, prisms_at(n), intensity, lidar2global[n], _rng(seed, 6, n), config.lidar)
+        pts, _ = render_sweep(town, prisms_at(n), intensity, lidar2global[n], _rng(seed, 6, n), config.lidar,
+                              config.renderer)
         sweeps[n] = Sweep(points=pts, lidar2global=lidar2global[n], timestamp=timestamp[n])
 
     intrinsics, cam2ego = camera_rig(config.camera)
+    rays = CameraRays.of(intrinsics, config.camera)
     visibility = gt.CameraVisibility(intrinsics, cam2ego, (config.camera.height, config.camera.width))
     scene_id = scene_id_of(seed)
     token = [f"{scene_id}_{k:03d}" for k in range(config.num_frames)]
@@ -128,7 +145,8 @@ def render_scene(seed: int, config: SceneConfig = SceneConfig()) -> RenderedScen
     frames = []
     for k, n in enumerate(key_steps):
         world = prisms_at(n)
-        images, depth = render_cameras(town, world, rgb, style, ego2global[n], intrinsics, cam2ego, config.camera)
+        images, depth = render_cameras(town, world, rgb, style, ego2global[n], intrinsics, cam2ego, config.camera,
+                                       config.renderer, rays)
         l2g = lidar2global[n]
         local = rigid_inverse(l2g)[:2, :2] @ (traj.center[n, :n_agents] - l2g[:2, 3]).T
         sel = np.flatnonzero(np.all(np.abs(local.T) < config.annotation_range, axis=1))

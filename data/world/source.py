@@ -38,7 +38,7 @@ class ProceduralDataset:
         self.scene_cache_size = int(scene_cache_size)
         self.seeds = [SPLIT_SEED_BASE[split] + first_seed + i for i in range(num_scenes)]
         self.scene_ids = [scene_id_of(s) for s in self.seeds]
-        self._config_doc = _jsonable(dataclasses.asdict(config))
+        self._config_doc = _jsonable(config.cache_key_fields())
         self._scenes: OrderedDict[int, RenderedScene] = OrderedDict()
         self._meta: dict[str, dict] = {}
 

@@ -23,12 +23,14 @@ def assemble_points(sweeps: list[Sweep], key_lidar2global: np.ndarray, key_times
     """float32 [P, 5] (x, y, z, intensity, Δt s): ``sweeps`` (key sweep first) moved into the key LiDAR frame,
     Δt = key time − sweep time. Every data path calls this, so cached and fresh samples are bit-identical."""
     global2key = rigid_inverse(key_lidar2global)
-    parts = []
+    out = np.empty((sum(sw.points.shape[0] for sw in sweeps), 5), np.float32)
+    row = 0
     for sw in sweeps:
         t = global2key @ sw.lidar2global
-        xyz = sw.points[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
-        dt = np.full((sw.points.shape[0], 1), (key_timestamp - sw.timestamp) / 1e6)
-        parts.append(np.concatenate([xyz, sw.points[:, 3:4].astype(np.float64), dt], axis=1))
-    if not parts:
-        return np.zeros((0, 5), np.float32)
-    return np.concatenate(parts).astype(np.float32)
+        end = row + sw.points.shape[0]
+        # float64 arithmetic, one rounding to float32 (written in place: no float64 [P, 5] intermediate)
+        out[row:end, :3] = sw.points[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
+        out[row:end, 3] = sw.points[:, 3]
+        out[row:end, 4] = (key_timestamp - sw.timestamp) / 1e6
+        row = end
+    return out
