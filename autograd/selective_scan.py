@@ -16,7 +16,9 @@ _OP = "selective_scan"
 
 
 class SelectiveScanFn(torch.autograd.Function):
-    """Inputs already checked, contiguous, in the compute dtype, B and C 4-D (batch, groups, N, L)."""
+    """Inputs already checked, in the compute dtype, B and C 4-D (batch, groups, N, L). u, delta, z (and the
+    output gradient) keep their strides: backends take any layout (the Warp CUDA schedule reads time-major
+    views, transposed (batch, L, dim) tensors, in place and coalesced)."""
 
     @staticmethod
     def forward(ctx, u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
@@ -34,7 +36,7 @@ class SelectiveScanFn(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor | None, grad_last: torch.Tensor | None = None):
         u, delta, A, B, C, D, z, delta_bias, saved = (None if t is None else t.detach() for t in ctx.saved_tensors)
-        grad_out = torch.zeros_like(u) if grad_out is None else grad_out.detach().contiguous()
+        grad_out = torch.zeros_like(u) if grad_out is None else grad_out.detach()
         if grad_last is not None:
             grad_last = grad_last.detach().contiguous()
         grads = kernel(_OP, "backward", ctx.backend)(grad_out, grad_last, u, delta, A, B, C, D, z, delta_bias,
@@ -102,7 +104,9 @@ def selective_scan_fn(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: 
     name = current_backend(backend)
 
     compute = torch.float64 if any(t.dtype == torch.float64 for _, t in present) else torch.float32
-    args = [None if t is None else t.to(compute).contiguous() for _, t in named]
+    per_step = ("u", "delta", "z")  # any strides; the small per-channel and B/C tensors contiguous
+    args = [None if t is None else t.to(compute) if name in per_step else t.to(compute).contiguous()
+            for name, t in named]
     result = SelectiveScanFn.apply(*args, delta_softplus, return_last_state, name)
     if return_last_state:
         out, last = result

@@ -7,7 +7,9 @@
 Inputs as in the Mamba mixer: z, D, delta_bias, delta_softplus, one group of B/C, float32. GB/s counts the
 bytes a pass must move at least (forward: read u, delta, z, B, C, write y; backward: read u, delta, z, dy,
 B, C, write du, ddelta, dz, dB, dC). ``--warp-plans`` also times the Warp kernels alone under other
-schedules (``CHUNKxSUB`` chunk-parallel, ``seq`` one thread per channel).
+schedules (``CHUNKxSUB`` chunk-parallel, ``seq`` one thread per channel; suffix ``f``: CUDA fast math).
+``--layout time-major`` hands u, delta, z and the output gradient over as transposed (batch, L, dim) tensors,
+as the mixer does (the Warp CUDA kernels read them in place, coalesced); ``contiguous`` as (batch, dim, L).
 """
 
 from __future__ import annotations
@@ -23,12 +25,19 @@ import torch
 from unilion.autograd.selective_scan import selective_scan_fn
 
 
+def per_step(x: torch.Tensor, layout: str) -> torch.Tensor:
+    """(batch, dim, L) ``x`` in ``layout``: contiguous, or time-major (a transposed (batch, L, dim) tensor)."""
+    return x.transpose(1, 2).contiguous().transpose(1, 2) if layout == "time-major" else x.contiguous()
+
+
 def make_inputs(batch: int, dim: int, length: int, n: int, device: str, dtype: torch.dtype,
-                requires_grad: bool) -> list[torch.Tensor]:
+                requires_grad: bool, layout: str = "contiguous") -> list[torch.Tensor]:
     g = torch.Generator().manual_seed(0)
 
     def rand(*shape: int, scale: float = 1.0, shift: float = 0.0) -> torch.Tensor:
         t = (torch.randn(*shape, generator=g) * scale + shift).to(device=device, dtype=dtype)
+        if len(shape) == 3 and shape[1] == dim:
+            t = per_step(t, layout)
         return t.requires_grad_(requires_grad)
 
     u = rand(batch, dim, length)
@@ -56,12 +65,13 @@ def time_ms(fn: Callable[[], None], device: str) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype) -> dict[str, Callable[[], None]]:
+def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"
+          ) -> dict[str, Callable[[], None]]:
     """The timed calls of one backend: forward (no grad), forward + backward, backward alone."""
     batch, dim, length, n = shape
-    plain = make_inputs(batch, dim, length, n, device, dtype, False)
-    leaves = make_inputs(batch, dim, length, n, device, dtype, True)
-    grad = torch.randn(batch, dim, length, device=device, dtype=dtype)
+    plain = make_inputs(batch, dim, length, n, device, dtype, False, layout)
+    leaves = make_inputs(batch, dim, length, n, device, dtype, True, layout)
+    grad = per_step(torch.randn(batch, dim, length, device=device, dtype=dtype), layout)
     kept = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
 
     def fwd() -> None:
@@ -86,15 +96,15 @@ def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
     return {"forward": fwd, "fwd+bwd": fwd + bwd, "backward": bwd}
 
 
-def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype
+def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"
                     ) -> dict[str, dict[str, Callable[[], None]]]:
     """Kernel-level calls of the Warp scan (float32/float64 only) under explicit schedules."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
     batch, dim, length, n = shape
-    u, delta, A, B, C, D, z, bias = make_inputs(batch, dim, length, n, device, dtype, False)
+    u, delta, A, B, C, D, z, bias = make_inputs(batch, dim, length, n, device, dtype, False, layout)
     args = (u, delta, A, B.unsqueeze(1).contiguous(), C.unsqueeze(1).contiguous(), D, z, bias, True)
-    grad = torch.randn_like(u)
+    grad = per_step(torch.randn(u.shape, device=device, dtype=dtype), layout)
     calls: dict[str, dict[str, Callable[[], None]]] = {}
     first = None
     for name in plans:
@@ -126,15 +136,17 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16", "float64"])
+    parser.add_argument("--layout", default="contiguous", choices=["contiguous", "time-major"],
+                        help="of u, delta, z and the output gradient")
     parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[f]|seq",
                         help="Warp schedules timed alone (f: CUDA fast math)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape
     print(f"selective_scan {args.device} batch={batch} dim={dim} L={length} N={n} {args.dtype} "
-          f"(z, D, delta_bias, softplus); torch threads={torch.get_num_threads()}")
-    calls = {backend: cases(backend, args.shape, args.device, dtype) for backend in args.backends}
-    calls.update(warp_plan_calls(args.warp_plans, args.shape, args.device, dtype))
+          f"(z, D, delta_bias, softplus) {args.layout}; torch threads={torch.get_num_threads()}")
+    calls = {backend: cases(backend, args.shape, args.device, dtype, args.layout) for backend in args.backends}
+    calls.update(warp_plan_calls(args.warp_plans, args.shape, args.device, dtype, args.layout))
     sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
     for _ in range(args.warmup):
         for by_phase in calls.values():

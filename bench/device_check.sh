@@ -3,7 +3,8 @@
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
 # STEPS (space-separated: tests ops scan mixer subm lift backbone backbone_ref) picks a subset; SCAN_BACKENDS the scan's backends
-# (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB or seq).
+# (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
+# SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times.
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1
@@ -22,10 +23,11 @@ scan_backends=${SCAN_BACKENDS:-warp taichi reference}
 for name in $steps; do  # in the order given
   case $name in
     tests) step tests "${TESTS_TIMEOUT:-400}" python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-} ;;
-    scan) step scan "${SCAN_TIMEOUT:-400}" bash -c "python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 \
+    scan) step scan "${SCAN_TIMEOUT:-400}" bash -c "for layout in ${SCAN_LAYOUTS:-contiguous time-major}; do
+      python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --layout \$layout \
       --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 &&
-      python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 \
-      --backends $scan_backends --repeat 7 --warmup 2" ;;
+      python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 --layout \$layout \
+      --backends $scan_backends --repeat 7 --warmup 2; done" ;;
     ops) step ops 100 python3 bench/gpu.py --out "$OUT/ops.json" ;;
     mixer) step mixer 150 python3 bench/bench_mamba_mixer.py --device cuda ${MIXER_ARGS:-} ;;
     subm) step subm 240 bash -c "for d in float32 float16; do python3 bench/bench_subm_conv.py --device cuda \

@@ -44,15 +44,28 @@ class MambaDirection(nn.Module):
         self.A_log._no_weight_decay = True
         self.D._no_weight_decay = True
 
-    def forward(self, x: torch.Tensor, z: torch.Tensor, backend: str | None = None) -> torch.Tensor:
-        """x, z: (batch, d_inner, L) -> y * silu(z): (batch, d_inner, L)."""
-        length = x.shape[-1]
-        x = F.silu(self.conv1d(x)[..., :length])
-        dt, B, C = self.x_proj(x.transpose(1, 2)).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
-        delta = (dt @ self.dt_proj.weight.t()).transpose(1, 2)  # the bias is applied inside the scan
+    def forward(self, xz: torch.Tensor, backend: str | None = None) -> torch.Tensor:
+        """xz: (batch, L, 2 d_inner), x | z as in_proj gives them -> y * silu(z): (batch, L, d_inner).
+
+        Time-major throughout: the scan gets (batch, d_inner, L) views of (batch, L, ·) tensors, which the
+        Warp CUDA kernels read in place and coalesced, and returns its output the same way."""
+        x, z = xz.chunk(2, dim=-1)
+        x = F.silu(self.causal_conv(x))
+        dt, B, C = self.x_proj(x).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
+        delta = dt @ self.dt_proj.weight.t()  # the bias is applied inside the scan
         A = -torch.exp(self.A_log.float())
-        return selective_scan_fn(x, delta, A, B.transpose(1, 2), C.transpose(1, 2), self.D.float(), z=z,
-                                 delta_bias=self.dt_proj.bias.float(), delta_softplus=True, backend=backend)
+        y = selective_scan_fn(x.transpose(1, 2), delta.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2),
+                              self.D.float(), z=z.transpose(1, 2), delta_bias=self.dt_proj.bias.float(),
+                              delta_softplus=True, backend=backend)
+        return y.transpose(1, 2)
+
+    def causal_conv(self, x: torch.Tensor) -> torch.Tensor:
+        """Depthwise causal conv1d over L of x (batch, L, d_inner) -> (batch, L, d_inner), without transposing:
+        run as a channels-last conv2d over a (batch, d_inner, 1, L) view."""
+        length, width = x.shape[1], self.conv1d.kernel_size[0]
+        out = F.conv2d(x.transpose(1, 2).unsqueeze(2), self.conv1d.weight.unsqueeze(2), self.conv1d.bias,
+                       padding=(0, width - 1), groups=self.conv1d.groups)
+        return out[..., :length].squeeze(2).transpose(1, 2)
 
 
 class BidirectionalMamba(nn.Module):
@@ -78,10 +91,9 @@ class BidirectionalMamba(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 3 or x.shape[-1] != self.d_model:
             raise ValueError(f"x: expected (groups, G, {self.d_model}), got {tuple(x.shape)}")
-        x_in, z = self.in_proj(x).transpose(1, 2).chunk(2, dim=1)  # (groups, d_inner, G) each
-        y = self.forward_scan(x_in, z, self.backend)
-        y = y + self.backward_scan(x_in.flip(-1), z.flip(-1), self.backend).flip(-1)
-        return self.out_proj(y.transpose(1, 2))
+        xz = self.in_proj(x)  # (groups, G, 2 d_inner): x | z
+        y = self.forward_scan(xz, self.backend) + self.backward_scan(xz.flip(1), self.backend).flip(1)
+        return self.out_proj(y)
 
 
 class MambaBlock(nn.Module):

@@ -62,6 +62,40 @@ def test_backends_agree():
         assert (out - ref).abs().max() <= 1e-5 * ref.abs().max(), name
 
 
+def written_out_mixer(m: BidirectionalMamba, x: torch.Tensor) -> torch.Tensor:
+    """SPEC 4.3 spelled out channel-major (as mamba-ssm lays it out), on a plain-PyTorch loop over the steps."""
+    import torch.nn.functional as F
+
+    def scan(direction, x_in: torch.Tensor, z: torch.Tensor) -> torch.Tensor:  # (b, d_inner, L) each
+        length = x_in.shape[-1]
+        u = F.silu(F.conv1d(x_in, direction.conv1d.weight, direction.conv1d.bias, padding=3,
+                            groups=direction.conv1d.groups)[..., :length])
+        dt, B, C = (u.transpose(1, 2) @ direction.x_proj.weight.t()).split(
+            [direction.dt_rank, direction.d_state, direction.d_state], dim=-1)
+        delta = F.softplus(dt @ direction.dt_proj.weight.t() + direction.dt_proj.bias).transpose(1, 2)
+        A = -torch.exp(direction.A_log)
+        h = u.new_zeros(*u.shape[:2], A.shape[1])
+        ys = []
+        for t in range(length):
+            h = torch.exp(delta[..., t, None] * A) * h + (delta[..., t] * u[..., t])[..., None] * B[:, None, t]
+            ys.append((h * C[:, None, t]).sum(-1) + direction.D * u[..., t])
+        return torch.stack(ys, -1) * F.silu(z)
+
+    x_in, z = (x @ m.in_proj.weight.t()).transpose(1, 2).chunk(2, dim=1)
+    y = scan(m.forward_scan, x_in, z) + scan(m.backward_scan, x_in.flip(-1), z.flip(-1)).flip(-1)
+    return y.transpose(1, 2) @ m.out_proj.weight.t()
+
+
+@pytest.mark.parametrize("backend_name", ["warp", "taichi", "reference"])
+def test_mixer_matches_the_written_out_formula(backend_name):
+    m = mixer(backend_name, seed=4)
+    x = groups(3, 37, seed=6)
+    with torch.no_grad():
+        expected = written_out_mixer(m, x)
+        got = m(x)
+    assert (got - expected).abs().max() <= 1e-5 * expected.abs().max()
+
+
 @pytest.mark.parametrize("backend_name", ["warp", "taichi", "reference"])
 def test_groups_are_independent(backend_name):
     m = mixer(backend_name)

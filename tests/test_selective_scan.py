@@ -150,6 +150,66 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, case):
             assert rel_err(a, b) < 1e-11, name
 
 
+def time_major(x: torch.Tensor, gap: int = 0) -> torch.Tensor:
+    """x (batch, dim, L) as a transposed (batch, L, dim + gap) tensor's first ``dim`` columns (gap > 0: not
+    dense, as mamba's in_proj output split into x | z is)."""
+    batch, dim, length = x.shape
+    store = torch.full((batch, length, dim + gap), float("nan"), dtype=x.dtype, device=x.device)
+    store[..., :dim] = x.transpose(1, 2)
+    return store[..., :dim].transpose(1, 2)
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+@pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(7, 4, bias=False)], ids=str)
+def test_strided_inputs_match_contiguous(backend_name, case, device):
+    """u, delta time-major, z a non-dense time-major slice, the output gradient time-major: same results as
+    contiguous inputs (the Warp CUDA schedule reads them in place)."""
+    inputs = make_inputs(case, device=device)
+    out, last, grads = outputs_and_grads(inputs, case, "reference")
+    strided = dict(inputs, u=time_major(inputs["u"]), delta=time_major(inputs["delta"]),
+                   z=time_major(inputs["z"], gap=5) if case.z else None)
+    leaves = {k: (v.detach().requires_grad_() if v is not None else None) for k, v in strided.items()}
+    result = run(leaves, case, backend_name)
+    got_out, got_last = result if case.last else (result, None)
+    assert rel_err(got_out, out) < 1e-5
+    if case.last:
+        assert rel_err(got_last, last) < 1e-5
+    g = torch.Generator().manual_seed(1)  # the seed outputs_and_grads weighs the output with
+    weight = torch.randn(got_out.shape, generator=g, dtype=got_out.dtype).to(device)
+    loss = (got_out * time_major(weight)).sum()
+    if case.last:
+        loss = loss + (got_last * torch.randn(got_last.shape, generator=g, dtype=got_last.dtype).to(device)).sum()
+    loss.backward()
+    for name, ref in grads.items():
+        assert rel_err(leaves[name].grad, ref) < 5e-5, name
+
+
+@pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, D=False)], ids=str)
+def test_warp_chunk_parallel_schedule_reads_strided_arrays_in_place(case):
+    """The chunk-parallel schedule on time-major and gapped arrays, run on the CPU: output (laid out as u) and
+    gradients (as their inputs) equal those of contiguous arrays."""
+    from unilion.kernels.selective_scan import warp
+
+    x = make_inputs(case, dtype=torch.float64, seed=2)
+    B, C = (x[k] if case.groups else x[k].unsqueeze(1) for k in ("B", "C"))
+    plan = warp.Plan(True, 16, 4)
+    g = torch.Generator().manual_seed(3)
+    grad_out = torch.randn(x["u"].shape, generator=g, dtype=torch.float64)
+    dense = (x["u"], x["delta"], x["A"], B.contiguous(), C.contiguous(), x["D"], x["z"], x["delta_bias"], True)
+    strided = (time_major(x["u"]), time_major(x["delta"], gap=3), *dense[2:6],
+               time_major(x["z"], gap=7), *dense[7:])
+    results = []
+    for args, dout in ((dense, grad_out), (strided, time_major(grad_out, gap=2))):
+        out, last, saved = warp.forward(*args, True, plan)
+        results.append((out, last, *warp.backward(dout, None, *args, saved, plan)))
+    assert results[1][0].stride(1) == 1  # time-major, as u
+    assert results[1][2].stride(1) == 1 and results[1][3].stride(1) == 1  # du, ddelta
+    for name, a, b in zip(("out", "last", "du", "ddelta", "dA", "dB", "dC", "dD", "dz", "ddelta_bias"), *results):
+        assert (a is None) == (b is None), name
+        if a is not None:
+            assert torch.allclose(a, b, rtol=1e-12, atol=1e-12), name
+
+
 @pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
 def test_backward_float64_matches_reference_across_chunks(backend_name):
     case = Case(150, 4, groups=2, batch=2, dim=4)

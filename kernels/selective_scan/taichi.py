@@ -225,10 +225,16 @@ def _inputs(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, 
             zeros if delta_bias is None else delta_bias]
 
 
+def _contiguous(*tensors: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
+    """The per-step inputs as the kernels index them (flat over (batch, dim, L))."""
+    return tuple(None if t is None else t.contiguous() for t in tensors)
+
+
 def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
             delta_softplus: bool, save_for_backward: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, L/CHUNK, N) or None)."""
+    u, delta, z = _contiguous(u, delta, z)
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
     out = torch.empty_like(u)
@@ -250,6 +256,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
              delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None
              ) -> tuple[torch.Tensor | None, ...]:
     """-> (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias), None where the input is None."""
+    u, delta, z, grad_out = _contiguous(u, delta, z, grad_out)
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
     if saved is None:

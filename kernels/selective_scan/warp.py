@@ -45,6 +45,8 @@ SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time
 CHUNK_CUDA = 16      # CUDA: short chunks give (chunks x channels) threads enough to fill the GPU
 SUB_CUDA = 4         # CUDA: thread-local arrays live in (L1-cached) local memory, so keep them small
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
+# Rows of the strides table a launch gets: (batch, dim, L) element strides of each per-step array.
+U, DELTA, Z, OUT, DOUT, DU, DDELTA, DZ = range(8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,11 +75,12 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
-             fast_math: bool = False) -> types.SimpleNamespace:
+             fast_math: bool, parallel: bool) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
-    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, and
-    fast math (CUDA)."""
+    atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
+    math (CUDA), and whether the schedule is chunk-parallel (whose kernels read per-step arrays of any
+    strides)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -94,6 +97,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         options["fast_math"] = True
     one = scalar(1.0)
     zero = scalar(0.0)
+    strided = parallel  # reads any strides; the sequential (CPU) schedule gets contiguous arrays, unit steps
 
     @wp.func(inline=True)
     def exp_poly(x: scalar) -> scalar:
@@ -159,10 +163,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     # Pointwise maps over a chunk's steps. Loops over time, not over the state: they vectorise. (Warp
     # passes vectors by value, so each returns its result.)
     @wp.func(inline=True)
-    def load_chunk(arr: wp.array(dtype=scalar), base: int, t0: int, t1: int, shift: scalar) -> chunk_steps:
+    def load_chunk(arr: wp.array(dtype=scalar), at: wp.vec2i, t0: int, t1: int, shift: scalar) -> chunk_steps:
         r = chunk_steps()
         for i in range(t1 - t0):
-            r[i] = arr[base + t0 + i] + shift
+            r[i] = arr[ix(at, t0 + i)] + shift
         return r
 
     @wp.func(inline=True)
@@ -206,9 +210,21 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
 
     @wp.func(inline=True)
     def offsets(item: wp.vec4i, dim: int, length: int, group_size: int, groups: int) -> wp.vec3i:
-        """-> (row b * dim + d, its first element in u/delta/z, its first row in Bt/Ct) of a work item."""
+        """-> (row b * dim + d, unused, its first row in Bt/Ct) of a work item."""
         row = item[0] * dim + item[1]
-        return wp.vec3i(row, row * length, (item[0] * groups + item[1] // group_size) * length)
+        return wp.vec3i(row, 0, (item[0] * groups + item[1] // group_size) * length)
+
+    @wp.func(inline=True)
+    def place(strides: wp.vec3i, item: wp.vec4i) -> wp.vec2i:
+        """-> (element of step 0, elements per step) of channel (b, d) in a (batch, dim, L) array of strides."""
+        return wp.vec2i(item[0] * strides[0] + item[1] * strides[1], strides[2])
+
+    @wp.func(inline=True)
+    def ix(at: wp.vec2i, t: int) -> int:
+        """Element of step ``t`` of a channel placed at ``at`` (unit step on the CPU: loops vectorise)."""
+        if wp.static(strided):
+            return at[0] + t * at[1]
+        return at[0] + t
 
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
@@ -216,12 +232,16 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                      u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                      Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                      z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
-                     out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec)):
+                     out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec),
+                     strides: wp.array(dtype=wp.vec3i)):
         # parallel: ``states`` holds every chunk's true start state (from ``carry_states``) and is read
         item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
+        pu = place(strides[U], item)
+        pdelta = place(strides[DELTA], item)
+        pz = place(strides[Z], item)
+        pout = place(strides[OUT], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        base = rows[1]
         bc = rows[2]
         a = A[item[1]]
         dd = D[item[1]]
@@ -236,19 +256,19 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 states[row * nchunks + k] = h
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
-            dts = load_chunk(delta, base, t0, t1, db)
+            dts = load_chunk(delta, pdelta, t0, t1, db)
             if use_softplus != 0:
                 dts = map_softplus(dts)
             if wp.static(gated):
-                gates = map_silu(load_chunk(z, base, t0, t1, zero))
+                gates = map_silu(load_chunk(z, pz, t0, t1, zero))
             for t in range(t0, t1):
                 dt = dts[t - t0]
-                ut = u[base + t]
+                ut = u[ix(pu, t)]
                 h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
                 y = wp.dot(Ct[bc + t], h) + dd * ut
                 if wp.static(gated):
                     y = y * gates[t - t0]
-                out[base + t] = y
+                out[ix(pout, t)] = y
         if item[3] == nchunks:
             last[row] = h
 
@@ -256,25 +276,26 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     def chunk_ends(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
                    use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
                    A: wp.array(dtype=vec), Bt: wp.array(dtype=vec), bias: wp.array(dtype=scalar),
-                   ends: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar)):
+                   ends: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar), strides: wp.array(dtype=wp.vec3i)):
         """Parallel forward, pass 1: each (chunk, channel) runs its chunk from a zero state."""
         item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        pu = place(strides[U], item)
+        pdelta = place(strides[DELTA], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        base = rows[1]
         bc = rows[2]
         a = A[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
         t0 = item[2] * CHUNK
         t1 = wp.min(t0 + CHUNK, length)
-        dts = load_chunk(delta, base, t0, t1, bias[item[1]])
+        dts = load_chunk(delta, pdelta, t0, t1, bias[item[1]])
         if use_softplus != 0:
             dts = map_softplus(dts)
         h = vec()
         total = zero
         for t in range(t0, t1):
             dt = dts[t - t0]
-            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
+            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
             total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
@@ -301,29 +322,32 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     def chunk_carries(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
                       use_softplus: int, delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                       Ct: wp.array(dtype=vec), z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
-                      dout: wp.array(dtype=scalar), carries: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar)):
+                      dout: wp.array(dtype=scalar), carries: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar),
+                      strides: wp.array(dtype=wp.vec3i)):
         """Parallel backward, pass 1: each (chunk, channel) runs the reverse recurrence of dL/dh over its
         chunk from a zero carry (it needs no states: dL/dh_t = exp(dt A) dL/dh_(t+1) + dy_t C_t)."""
         item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        pdelta = place(strides[DELTA], item)
+        pz = place(strides[Z], item)
+        pdout = place(strides[DOUT], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        base = rows[1]
         bc = rows[2]
         a = A[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
         t0 = item[2] * CHUNK
         t1 = wp.min(t0 + CHUNK, length)
-        dts = load_chunk(delta, base, t0, t1, bias[item[1]])
+        dts = load_chunk(delta, pdelta, t0, t1, bias[item[1]])
         if use_softplus != 0:
             dts = map_softplus(dts)
         gates = chunk_steps()
         if wp.static(gated):
-            gates = map_silu(load_chunk(z, base, t0, t1, zero))
+            gates = map_silu(load_chunk(z, pz, t0, t1, zero))
         carry = vec()
         total = zero
         for tr in range(t0, t1):
             t = t1 - 1 - (tr - t0)
-            dy = dout[base + t]
+            dy = dout[ix(pdout, t)]
             if wp.static(gated):
                 dy = dy * gates[t - t0]
             dt = dts[t - t0]
@@ -342,13 +366,20 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                       du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
                       dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dB_flat: wp.array(dtype=scalar),
                       dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=vec),
-                      dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar)):
+                      dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar),
+                      strides: wp.array(dtype=wp.vec3i)):
         # parallel: ``dlast`` holds the carry entering every chunk (from ``carry_states``); the dA, dD and
         # d(delta_bias) rows are per (channel, chunk)
         item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
+        pu = place(strides[U], item)
+        pdelta = place(strides[DELTA], item)
+        pz = place(strides[Z], item)
+        pdout = place(strides[DOUT], item)
+        pdu = place(strides[DU], item)
+        pddelta = place(strides[DDELTA], item)
+        pdz = place(strides[DZ], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        base = rows[1]
         bc = rows[2]
         a = A[item[1]]
         dd = D[item[1]]
@@ -378,12 +409,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
             # pointwise factors of the chunk's steps
-            dts = load_chunk(delta, base, t0, t1, db)
+            dts = load_chunk(delta, pdelta, t0, t1, db)
             if use_softplus != 0:
                 dsps = map_sigmoid(dts)
                 dts = map_softplus(dts)
             if wp.static(gated):
-                zs = load_chunk(z, base, t0, t1, zero)
+                zs = load_chunk(z, pz, t0, t1, zero)
                 gates = map_silu(zs)
                 dgates = map_dsilu(zs)
             # pass 1: states at the sub-chunk starts, from the chunk's saved start state
@@ -393,7 +424,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 if wp.static(nsub > 1):
                     for t in range(t0 + s * sub, wp.min(t0 + s * sub + sub, t1)):
                         dt = dts[t - t0]
-                        h = wp.cw_mul(vexp(dt * a), h) + (dt * u[base + t]) * Bt[bc + t]
+                        h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
             for sr in range(nsub):
                 s0 = t0 + (nsub - 1 - sr) * sub
                 s1 = wp.min(s0 + sub, t1)
@@ -402,7 +433,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 for t in range(s0, s1):
                     dt = dts[t - t0]
                     decay = vexp(dt * a)
-                    h = wp.cw_mul(decay, h) + (dt * u[base + t]) * Bt[bc + t]
+                    h = wp.cw_mul(decay, h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
                     hs[t - s0] = h
                     decays[t - s0] = decay
                 # pass 3: reverse recurrence
@@ -411,12 +442,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     j = t - t0
                     h = hs[t - s0]
                     dt = dts[j]
-                    ut = u[base + t]
+                    ut = u[ix(pu, t)]
                     bt = Bt[bc + t]
                     ct = Ct[bc + t]
-                    dy = dout[base + t]
+                    dy = dout[ix(pdout, t)]
                     if wp.static(gated):
-                        dz[base + t] = dy * (wp.dot(ct, h) + dd * ut) * dgates[j]
+                        dz[ix(pdz, t)] = dy * (wp.dot(ct, h) + dd * ut) * dgates[j]
                         dy = dy * gates[j]
                     g = carry + dy * ct
                     dtu = dt * ut
@@ -432,9 +463,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     ga = wp.cw_mul(g, h - dtu * bt)
                     dA_acc = dA_acc + dt * ga
                     ddx = (ut * gb + wp.dot(ga, a)) * dsps[j]
-                    ddelta[base + t] = ddx
+                    ddelta[ix(pddelta, t)] = ddx
                     dbias_acc += ddx
-                    du[base + t] = dy * dd + dt * gb
+                    du[ix(pdu, t)] = dy * dd + dt * gb
                     dD_acc += dy * ut
                     carry = wp.cw_mul(decays[t - s0], g)
         dA_rows[out_row] = dA_acc
@@ -494,6 +525,33 @@ def _flat(t: torch.Tensor) -> Any:
     return warp_runtime.array(t.reshape(-1))
 
 
+def _span(t: torch.Tensor) -> Any:
+    """A flat Warp array over the storage ``t`` spans (any non-negative strides), indexed with ``t.stride()``."""
+    span = 1 + sum((size - 1) * stride for size, stride in zip(t.shape, t.stride())) if t.numel() else 0
+    return warp_runtime.array(torch.as_strided(t, (span,), (1,), t.storage_offset()))
+
+
+def _strides_table(like: torch.Tensor, tensors: dict[int, torch.Tensor | None]) -> Any:
+    """The (8,) vec3i strides table of a launch: row ``slot`` = tensors[slot].stride() (u's where absent)."""
+    wp = warp_runtime.warp()
+    rows = [(tensors.get(slot) if tensors.get(slot) is not None else like).stride() for slot in range(8)]
+    return warp_runtime.array(torch.tensor(rows, dtype=torch.int32).to(like.device), dtype=wp.vec3i)
+
+
+def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
+    """An uninitialised (batch, dim, L) tensor laid out as ``t`` is: time-major (``stride(1) < stride(2)``,
+    as a transposed (batch, L, dim) tensor) or contiguous."""
+    if t.dim() == 3 and t.stride(1) < t.stride(2):
+        return t.new_empty(t.shape[0], t.shape[2], t.shape[1]).transpose(1, 2)
+    return torch.empty_like(t, memory_format=torch.contiguous_format)
+
+
+def _per_step(t: torch.Tensor | None, plan: Plan) -> torch.Tensor | None:
+    """A per-step (batch, dim, L) input as the kernels take it: any strides under the chunk-parallel schedule,
+    contiguous under the sequential one."""
+    return t if t is None or plan.parallel else t.contiguous()
+
+
 def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
             delta_softplus: bool, plan: Plan) -> tuple[Any, list[int], list[Any]]:
@@ -503,13 +561,13 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     cuda = u.device.type == "cuda"
     tiled = cuda and (dim // groups) % BLOCK == 0
     ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
-                  cuda and plan.fast_math)
+                  cuda and plan.fast_math, plan.parallel)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
-    arrays = [_flat(u), _flat(delta), _rows(A, ks.vec), _rows(B.transpose(-1, -2).contiguous(), ks.vec),
+    arrays = [_span(u), _span(delta), _rows(A, ks.vec), _rows(B.transpose(-1, -2).contiguous(), ks.vec),
               _rows(C.transpose(-1, -2).contiguous(), ks.vec), _flat(zeros if D is None else D),
-              _flat(u if z is None else z), _flat(zeros if delta_bias is None else delta_bias)]
+              _span(u if z is None else z), _flat(zeros if delta_bias is None else delta_bias)]
     return ks, sizes, arrays
 
 
@@ -531,29 +589,33 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, chunks, N) or None).
 
-    Inputs as in ``reference`` (contiguous, float32 or float64, B/C 4-D). ``plan`` overrides the device's
-    schedule (``Plan.for_device``); ``backward`` must be given the same."""
+    Inputs as in ``reference`` (float32 or float64, B/C 4-D). u, delta, z may have any strides: the
+    chunk-parallel schedule (CUDA) reads them in place (time-major ones, i.e. transposed (batch, L, dim)
+    tensors, coalesce) and lays the output out as u; the sequential one (CPU) makes them contiguous. ``plan`` overrides the device's schedule
+    (``Plan.for_device``); ``backward`` must be given the same."""
     batch, dim, length = u.shape
     n = A.shape[1]
     plan = plan or Plan.for_device(u.device)
+    u, delta, z = (_per_step(t, plan) for t in (u, delta, z))
     nchunks = plan.chunks(length)
     ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
-    out = torch.empty_like(u)
+    out = empty_like_layout(u)
+    strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
     last = u.new_zeros(batch, dim, n)
     channels = batch * dim
     if plan.parallel and channels * nchunks > 0:
         ends = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         warp_runtime.launch(ks.chunk_ends, channels * nchunks,
-                            [*sizes, *arrays[:4], arrays[7], _rows(ends, ks.vec), _flat(dt_sums)], like=u)
+                            [*sizes, *arrays[:4], arrays[7], _rows(ends, ks.vec), _flat(dt_sums), strides], like=u)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
-                [*sizes, 0, 1, *arrays, _flat(out), _rows(last, ks.vec), _rows(states, ks.vec)], u)
+                [*sizes, 0, 1, *arrays, _span(out), _rows(last, ks.vec), _rows(states, ks.vec), strides], u)
     else:
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
         _launch(ks.forward, channels, dim // B.shape[1],
-                [*sizes, int(save_for_backward), 0, *arrays, _flat(out), _rows(last, ks.vec),
-                 _rows(states, ks.vec)], u)
+                [*sizes, int(save_for_backward), 0, *arrays, _span(out), _rows(last, ks.vec),
+                 _rows(states, ks.vec), strides], u)
     return out, last, states if save_for_backward else None
 
 
@@ -567,15 +629,17 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     state, or None."""
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
+    plan = plan or Plan.for_device(u.device)
+    u, delta, z, grad_out = (_per_step(t, plan) for t in (u, delta, z, grad_out))
     if saved is None:
         saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
-    plan = plan or Plan.for_device(u.device)
     nchunks = plan.chunks(length)
     ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
-    grad_out = grad_out.contiguous()
-    du = torch.empty_like(u)
-    ddelta = torch.empty_like(u)
-    dz = torch.empty_like(u) if z is not None else u.new_empty(0)
+    du = empty_like_layout(u)
+    ddelta = empty_like_layout(delta)
+    dz = empty_like_layout(z) if z is not None else u
+    strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
+                                 DZ: dz if z is not None else None})
     dBt = u.new_zeros(batch, groups, length, n)
     dCt = u.new_zeros(batch, groups, length, n)
     channels = batch * dim
@@ -588,8 +652,8 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         local = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         warp_runtime.launch(ks.chunk_carries, channels * nchunks,
-                            [*sizes, arrays[1], arrays[2], arrays[4], arrays[6], arrays[7], _flat(grad_out),
-                             _rows(local, ks.vec), _flat(dt_sums)], like=u)
+                            [*sizes, arrays[1], arrays[2], arrays[4], arrays[6], arrays[7], _span(grad_out),
+                             _rows(local, ks.vec), _flat(dt_sums), strides], like=u)
         dlast = _carry(ks, u, A, local, dt_sums, grad_last, reverse=True)
         threads = channels * nchunks
     else:
@@ -597,8 +661,9 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         threads = channels
     _launch(ks.backward, threads, dim // groups,
             [*sizes, int(grad_last is not None), int(parallel_launch), *arrays, _rows(saved, ks.vec),
-             _flat(grad_out), _rows(dlast, ks.vec), _flat(du), _flat(ddelta), _flat(dz), _rows(dBt, ks.vec),
-             _rows(dCt, ks.vec), _flat(dBt), _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)],
+             _span(grad_out), _rows(dlast, ks.vec), _span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec),
+             _rows(dCt, ks.vec), _flat(dBt), _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows),
+             strides],
             u, ks.block_dim)
     return (du, ddelta, dA_rows.sum((0, 2)), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum((0, 2)) if D is not None else None, dz if z is not None else None,
