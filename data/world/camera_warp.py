@@ -12,6 +12,7 @@ import numpy as np
 from . import materials as mat
 from .camera import _SHADE_TABLE, CameraRays
 from .ground_tables import GroundTables
+from .ground_tables_warp import ground_code, table_arrays
 from .prisms import Prisms
 from .raycast import FACE_END, FACE_TOP, FanPairs
 from .raycast_warp import resolve_fan, warp_array, wp
@@ -23,19 +24,6 @@ END = wp.constant(FACE_END)
 TOP = wp.constant(FACE_TOP)
 BUILDING = wp.constant(mat.STYLE_BUILDING)
 VEHICLE = wp.constant(mat.STYLE_VEHICLE)
-
-
-@wp.func
-def ground_code(x: wp.float64, y: wp.float64, extent: wp.float64, scale: wp.float64,
-                state_x: wp.array(dtype=wp.uint8), state_y: wp.array(dtype=wp.uint8),
-                block_x: wp.array(dtype=wp.int16), block_y: wp.array(dtype=wp.int16),
-                block_kind: wp.array2d(dtype=wp.int8), rules: wp.array3d(dtype=wp.uint16)) -> int:
-    """As ``GroundTables.code`` for one point."""
-    last = wp.int64(state_x.shape[0] - 1)
-    ix = wp.clamp(wp.int64((x + extent) * scale), wp.int64(0), last)
-    iy = wp.clamp(wp.int64((y + extent) * scale), wp.int64(0), last)
-    kind = int(block_kind[int(block_x[int(ix)]), int(block_y[int(iy)])])
-    return int(rules[int(state_x[int(ix)]), int(state_y[int(iy)]), kind])
 
 
 @wp.func
@@ -171,9 +159,6 @@ def shade_cameras(town: Town, prisms: Prisms, rgb: np.ndarray, style: np.ndarray
         warp_array(pair_prism, i64), warp_array(scratch[0], f64), warp_array(scratch[1], i64),
         warp_array(scratch[2], wp.int8), warp_array(np.asarray(rgb, np.float64), f64),
         warp_array(np.asarray(style, np.int64), i64), warp_array(prisms.z1, f64), warp_array(_SHADE_TABLE, f64),
-        wp.vec3d(*mat.GLASS_RGB), warp_array(surface_rgb, f64), warp_array(paint_rgb, f64), f64(table.extent),
-        f64(table.scale), warp_array(table.state_x, wp.uint8), warp_array(table.state_y, wp.uint8),
-        warp_array(table.block_x, wp.int16), warp_array(table.block_y, wp.int16),
-        warp_array(table.block_kind, wp.int8), warp_array(table.rules, wp.uint16),
+        wp.vec3d(*mat.GLASS_RGB), warp_array(surface_rgb, f64), warp_array(paint_rgb, f64), *table_arrays(table),
         warp_array(images, wp.uint8), warp_array(depth, f32)])
     return images, depth

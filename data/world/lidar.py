@@ -43,11 +43,16 @@ def render_sweep(town: Town, prisms: Prisms, intensity: np.ndarray, lidar2global
     rng_m = hits.s * r_scale
     keep = (rng_m <= config.max_range) & (rng.random(hits.s.shape) >= config.dropout)
     flat = np.flatnonzero(keep)
+    noise = np.clip(rng.standard_normal(flat.size, dtype=np.float32) * config.noise_m, -2 * config.noise_m,
+                    2 * config.noise_m)
+    jitter = rng.random((2, flat.size), dtype=np.float32)
+    if renderer == "warp":
+        from .lidar_warp import sweep_returns
+        return sweep_returns(GroundTables.of(town), origin, yaw, flat, hits.s, hits.prism, r_scale[0], phi, slope,
+                             noise, jitter, intensity, config.max_range)
     a_idx, k_idx = np.divmod(flat, config.beams)
     s = hits.s.ravel()[flat]
     r = rng_m.ravel()[flat]
-    noise = np.clip(rng.standard_normal(r.size, dtype=np.float32) * config.noise_m, -2 * config.noise_m,
-                    2 * config.noise_m)
     s = s * (r + noise) / r
     points = np.empty((r.size, 4), np.float32)
     sx, sy = s * np.cos(phi)[a_idx], s * np.sin(phi)[a_idx]
@@ -63,7 +68,6 @@ def render_sweep(town: Town, prisms: Prisms, intensity: np.ndarray, lidar2global
         surface_i, paint_i = ground_intensity_table()
         paint = (code >> 2) & 3
         base[on_ground] = np.where(paint > 0, paint_i[paint], surface_i[code & 3])
-    jitter = rng.random((2, r.size), dtype=np.float32)
     value = base * (1.0 - 0.3 * r / config.max_range) * (0.8 + 0.4 * jitter[0]) + 3.0 * (jitter[1] - 0.5)
     points[:, 3] = np.clip(np.round(value), 0, 255)
     return points, prism
