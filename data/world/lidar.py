@@ -28,7 +28,8 @@ class LidarConfig:
 
 
 def render_sweep(town: Town, prisms: Prisms, intensity: np.ndarray, lidar2global: np.ndarray,
-                 rng: np.random.Generator, config: LidarConfig, renderer: str = "numpy") -> tuple[np.ndarray, np.ndarray]:
+                 rng: np.random.Generator, config: LidarConfig,
+                 renderer: str = "numpy") -> tuple[np.ndarray, np.ndarray]:
     """One revolution from the pose ``lidar2global`` (level, z above the ground). ``intensity`` [N] is each
     prism's reflectivity. Returns points float32 [P, 4] (x, y, z, intensity) in this LiDAR's frame and the
     index of the prism each point hit (int64 [P], -1 for the ground). ``renderer``: the ray-cast backend

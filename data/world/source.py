@@ -3,7 +3,6 @@ optionally backed by the on-disk cache."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from collections import OrderedDict
 
