@@ -39,8 +39,10 @@ def voxel_key(p: wp.vec3d, low: wp.vec3d, size: wp.vec3d, upper: wp.vec3d, shape
     valid = int(1)
     cell = wp.vec3l()
     for axis in range(3):
-        f = wp.floor((p[axis] - low[axis]) / size[axis])
-        if f >= wp.float64(0.0) and f < upper[axis]:  # False for NaN and Inf
+        f = (p[axis] - low[axis]) / size[axis]
+        # floor(f) in [0, upper) <=> 0 <= f < upper (upper is whole), and there floor is truncation: no libm
+        # floor call. False for NaN and Inf.
+        if f >= wp.float64(0.0) and f < upper[axis]:
             cell[axis] = wp.int64(f)
         else:
             valid = 0
@@ -50,51 +52,51 @@ def voxel_key(p: wp.vec3d, low: wp.vec3d, size: wp.vec3d, upper: wp.vec3d, shape
     return key
 
 
+# Packed top-k keys: ordered(probability bits) * 2^b + (2^b - 1 - bin), exact float64 integers while
+# |ordered| < 2^31 and 2^b (b = bin_bits(D)) <= 2^MAX_BIN_BITS; the largest key is the most probable bin, the lower
+# bin on ties. max / min over them vectorise on the CPU, where an insertion list costs a branch miss a step.
+MAX_BIN_BITS = 22
+ONE_F32_BITS = wp.constant(wp.int32(0x3F800000))  # 1.0f
+
+
+def packed_top_k(dtype: torch.dtype, depth_bins: int) -> bool:
+    """Whether the top-k runs on packed keys (float32 probabilities, at most 2^MAX_BIN_BITS bins)."""
+    return dtype == torch.float32 and depth_bins <= 1 << MAX_BIN_BITS
+
+
+def bin_bits(depth_bins: int) -> int:
+    """Low bits of a packed key that hold the bin: 2^bits >= depth_bins."""
+    return (depth_bins - 1).bit_length()
+
+
+def pixel_lanes(device: torch.device, hw: int) -> int:
+    """Pixels a lift thread handles: on the CPU up to 16 neighbours, walked in step so that the top-k runs on
+    lane vectors; on CUDA one, neighbouring threads reading neighbouring pixels."""
+    lanes = 1 if device.type == "cuda" else 16
+    while hw % lanes:
+        lanes //= 2
+    return lanes
+
+
 @functools.cache
-def _candidates_kernel(k: int, scalar_name: str) -> Any:
-    """Top-k + unprojection + voxel key kernel for probabilities of type ``scalar_name``."""
+def _candidates_kernel(k: int, scalar_name: str, lanes: int, packed: bool) -> Any:
+    """Top-k + unprojection + voxel key kernel for probabilities of type ``scalar_name``, ``lanes`` pixels a
+    thread, top-k on packed keys (float32) or by an insertion list."""
     scalar = getattr(wp, scalar_name)
     values_t = wp.types.vector(length=k, dtype=scalar)
     bins_t = wp.types.vector(length=k, dtype=wp.int32)
+    bits_t = wp.types.vector(length=lanes, dtype=wp.int32)
+    keys_t = wp.types.vector(length=lanes, dtype=wp.float64)
+    best_keys_t = wp.types.matrix(shape=(k, lanes), dtype=wp.float64)
+    # -march=native (CPU builds only) lets the lane vectors use the host's widest registers
+    options = {**_GEOMETRY_OPTIONS, "max_unroll": max(16, k, lanes), "cpu_compiler_flags": "-march=native"}
 
-    @wp.kernel(module="unique", module_options={**_GEOMETRY_OPTIONS, "max_unroll": max(16, k)})
-    def lift_candidates(offset: int, probs: wp.array(dtype=scalar), depth_bins: int, hw: int,
-                        params: wp.array2d(dtype=wp.float64), cams: int, width: int, pixel_step: wp.vec2d,
-                        depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d, upper: wp.vec3d, shape_xyz: wp.vec3l,
-                        weight_by_prob: int, keys: wp.array(dtype=wp.int64), bins: wp.array(dtype=wp.int32),
-                        weights: wp.array(dtype=scalar)):
-        # probs flat over [B*N, D, H*W]; one thread per (b*N + n, pixel)
-        t, _ = wp.tid()
-        t += offset
-        bn = t // hw
-        pix = t - bn * hw
-        best = values_t(-scalar(wp.inf))
-        best_bin = bins_t()
-        for j in range(k):
-            best_bin[j] = j  # only -inf / NaN probabilities leave a slot unfilled: keep its bin valid
-        threshold = best[k - 1]
-        # a while loop with a running index: Warp's range() loops cost about twice as much on the CPU here
-        d = int(0)
-        index = bn * depth_bins * hw + pix
-        while d < depth_bins:
-            p = probs[index]
-            if p > threshold:  # strict: a later (higher) bin never displaces an equal one
-                carry = p
-                carry_bin = d
-                moving = int(0)
-                for j in range(k):
-                    if moving == 1 or carry > best[j]:
-                        held = best[j]
-                        held_bin = best_bin[j]
-                        best[j] = carry
-                        best_bin[j] = carry_bin
-                        carry = held
-                        carry_bin = held_bin
-                        moving = 1
-                threshold = best[k - 1]
-            d += 1
-            index += hw
-
+    @wp.func
+    def write_candidates(t: int, bn: int, pix: int, best_bin: bins_t, params: wp.array2d(dtype=wp.float64),
+                         cams: int, width: int, pixel_step: wp.vec2d, depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d,
+                         upper: wp.vec3d, shape_xyz: wp.vec3l, keys: wp.array(dtype=wp.int64),
+                         bins: wp.array(dtype=wp.int32)):
+        """Unproject pixel t's kept bins and write its candidates' voxel keys and bins."""
         row = pix // width
         u = wp.float64(pix - row * width) * pixel_step[1]
         v = wp.float64(row) * pixel_step[0]
@@ -111,10 +113,89 @@ def _candidates_kernel(k: int, scalar_name: str) -> Any:
             q = t * k + j
             keys[q] = voxel_key(point, low, size, upper, shape_xyz, b)
             bins[q] = best_bin[j]
-            if weight_by_prob == 1:
-                weights[q] = best[j]
-            else:
-                weights[q] = scalar(1.0)
+
+    @wp.kernel(module="unique", module_options=options)
+    def lift_candidates(offset: int, bits: wp.array3d(dtype=bits_t), probs: wp.array4d(dtype=scalar),
+                        bin_bits: int, params: wp.array2d(dtype=wp.float64), cams: int, width: int,
+                        pixel_step: wp.vec2d, depth: wp.vec2d, low: wp.vec3d, size: wp.vec3d, upper: wp.vec3d,
+                        shape_xyz: wp.vec3l, weight_by_prob: int, keys: wp.array(dtype=wp.int64),
+                        bins: wp.array(dtype=wp.int32), weights: wp.array(dtype=scalar),
+                        weight_bits: wp.array(dtype=wp.int32)):
+        # probs [B*N, H*W / lanes, D, lanes] (any strides); when packed, bits is its int32 view and weight_bits
+        # that of weights. One thread per (b*N + n, group of lanes neighbouring pixels).
+        tile, _ = wp.tid()
+        tile += offset
+        groups = probs.shape[1]
+        depth_bins = probs.shape[2]
+        bn = tile // groups
+        g = tile - bn * groups
+        if wp.static(packed):
+            best_keys = best_keys_t()
+            for j in range(k):
+                best_keys[j] = keys_t(-wp.inf)
+            zero = keys_t()
+            one = keys_t(wp.float64(1.0))
+            sign = keys_t(wp.float64(-2147483648.0))
+            low_bits = (wp.int64(1) << wp.int64(bin_bits)) - wp.int64(1)
+            scale = wp.float64(low_bits + wp.int64(1))
+            top = wp.float64(low_bits)
+            d = int(0)
+            while d < depth_bins:
+                x = keys_t(bits[bn, g, d])
+                # float bits -> ordered integers: negatives (sign bit set) reversed, -0.0 next to +0.0
+                neg = wp.min(zero, x)
+                ordered = wp.max(x, zero) + wp.cw_mul(wp.min(one, -neg), sign) - neg
+                v = ordered * scale + keys_t(top - wp.float64(d))
+                for j in range(k):  # insert v: every slot keeps the larger, passes the smaller on
+                    held = best_keys[j]
+                    best_keys[j] = wp.max(held, v)
+                    v = wp.min(held, v)
+                d += 1
+            for lane in range(lanes):
+                pix = g * lanes + lane
+                t = bn * groups * lanes + pix
+                best_bin = bins_t()
+                for j in range(k):
+                    key = wp.int64(best_keys[j, lane])  # exact: a whole number below 2^53
+                    best_bin[j] = wp.int32(low_bits - (key & low_bits))
+                    rank = wp.int32(key >> wp.int64(bin_bits))  # arithmetic shift: floor division
+                    # the kept probability's bits, through the int32 view of weights (Warp has no bit cast)
+                    value = wp.where(rank >= 0, rank, wp.int32(-2147483648) - rank)
+                    weight_bits[t * k + j] = wp.where(weight_by_prob == 1, value, ONE_F32_BITS)
+                write_candidates(t, bn, pix, best_bin, params, cams, width, pixel_step, depth, low, size, upper,
+                                 shape_xyz, keys, bins)
+        else:
+            for lane in range(lanes):
+                best = values_t(-scalar(wp.inf))
+                best_bin = bins_t()
+                for j in range(k):
+                    best_bin[j] = j  # only -inf / NaN probabilities leave a slot unfilled: keep its bin valid
+                threshold = best[k - 1]
+                # a while loop: Warp's range() loops cost about twice as much on the CPU here
+                d = int(0)
+                while d < depth_bins:
+                    p = probs[bn, g, d, lane]
+                    if p > threshold:  # strict: a later (higher) bin never displaces an equal one
+                        carry = p
+                        carry_bin = d
+                        moving = int(0)
+                        for j in range(k):
+                            if moving == 1 or carry > best[j]:
+                                held = best[j]
+                                held_bin = best_bin[j]
+                                best[j] = carry
+                                best_bin[j] = carry_bin
+                                carry = held
+                                carry_bin = held_bin
+                                moving = 1
+                        threshold = best[k - 1]
+                    d += 1
+                pix = g * lanes + lane
+                t = bn * groups * lanes + pix
+                for j in range(k):
+                    weights[t * k + j] = wp.where(weight_by_prob == 1, best[j], scalar(1.0))
+                write_candidates(t, bn, pix, best_bin, params, cams, width, pixel_step, depth, low, size, upper,
+                                 shape_xyz, keys, bins)
 
     return lift_candidates
 
@@ -194,10 +275,10 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 
 
-def _shards(like: torch.Tensor, work: int) -> int:
-    """Concurrent launches for ``work`` items: Warp runs a CPU launch on one thread (releasing the GIL), so
-    on the CPU a launch is cut into one shard per torch thread; CUDA takes one launch."""
-    return 1 if like.device.type == "cuda" else max(1, min(torch.get_num_threads(), work // 1024))
+def _shards(like: torch.Tensor, work: int, grain: int) -> int:
+    """Concurrent launches for ``work`` items, at least ``grain`` a shard: Warp runs a CPU launch on one thread
+    (releasing the GIL), so on the CPU a launch is cut into one shard per torch thread; CUDA takes one launch."""
+    return 1 if like.device.type == "cuda" else max(1, min(torch.get_num_threads(), work // grain))
 
 
 def _run(kernel: Any, launches: list[tuple[tuple[int, int], list[Any]]], like: torch.Tensor) -> None:
@@ -216,10 +297,11 @@ def _run(kernel: Any, launches: list[tuple[tuple[int, int], list[Any]]], like: t
         future.result()
 
 
-def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like: torch.Tensor) -> None:
+def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like: torch.Tensor,
+                   grain: int = 1024) -> None:
     """Launch a per-pixel kernel (first input: the pixel offset) over (pixels, lanes), in contiguous shards of
-    pixels on the CPU; such kernels write only their own pixels' outputs."""
-    shards = _shards(like, pixels)
+    pixels (at least ``grain`` a shard) on the CPU; such kernels write only their own pixels' outputs."""
+    shards = _shards(like, pixels, grain)
     bounds = [pixels * i // shards for i in range(shards + 1)]
     _run(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:])], like)
 
@@ -263,11 +345,21 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     keys, bins, weights = grid.candidate_buffers(pixels, rows.dtype, device)
     z_size, y_size, x_size = grid.spatial_shape
     shape_xyz = wp.vec3l(x_size, y_size, z_size)
-    _launch_pixels(_candidates_kernel(grid.k, _scalar_name(rows.dtype)), pixels, 1,
-                   [wc.arr(depth_probs.view(-1)), depth_bins, height * width, wc.arr(params), cams, width,
-                    wp.vec2d(*grid.pixel_step), wp.vec2d(grid.depth_start, grid.depth_step),
-                    wp.vec3d(*grid.range_min), wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size),
-                    shape_xyz, int(grid.weight_by_prob), wc.arr(keys), wc.arr(bins), wc.arr(weights)], rows)
+    hw = height * width
+    lanes = pixel_lanes(device, hw)
+    packed = packed_top_k(depth_probs.dtype, depth_bins)
+    tiles = depth_probs.view(batch * cams, depth_bins, hw // lanes, lanes).permute(0, 2, 1, 3)
+    if lanes > 1:  # each thread then walks its pixels' bins through contiguous memory, which the CPU wants
+        tiles = tiles.contiguous()
+    bits = tiles.view(torch.int32) if packed else torch.empty((0, 0, 0, lanes), dtype=torch.int32, device=device)
+    kernel = _candidates_kernel(grid.k, _scalar_name(rows.dtype), lanes, packed)
+    _launch_pixels(kernel, batch * cams * hw // lanes, 1,
+                   [wc.arr(bits, wp.types.vector(length=lanes, dtype=wp.int32)), wc.arr(tiles),
+                    bin_bits(depth_bins), wc.arr(params), cams, width, wp.vec2d(*grid.pixel_step),
+                    wp.vec2d(grid.depth_start, grid.depth_step), wp.vec3d(*grid.range_min),
+                    wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size), shape_xyz, int(grid.weight_by_prob),
+                    wc.arr(keys), wc.arr(bins), wc.arr(weights),
+                    wc.arr(weights.view(torch.int32) if packed else bits.view(-1))], rows, grain=1024 // lanes)
 
     unique, inverse, counts = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
     m = unique.shape[0]
