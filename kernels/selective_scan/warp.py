@@ -57,6 +57,7 @@ class Plan:
     chunk: int
     sub: int
     fast_math: bool = False  # CUDA: compile with fast math (exp as one ex2.approx; no effect on the CPU)
+    block_reduce: bool = True  # CUDA backward: sum dB/dC over a block's channels before the atomics
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -559,7 +560,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
-    tiled = cuda and (dim // groups) % BLOCK == 0
+    tiled = cuda and plan.block_reduce and (dim // groups) % BLOCK == 0
     ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel)
     zeros = u.new_zeros(dim)
