@@ -213,17 +213,20 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
     def sum_candidates(offset: int, order: wp.array(dtype=wp.int32), starts: wp.array(dtype=wp.int32),
                        counts: wp.array(dtype=wp.int32), rows: wp.array2d(dtype=row_t),
                        weights: wp.array(dtype=scalar), lanes: int, out: wp.array2d(dtype=row_t)):
-        # one thread per (voxel, lane): the voxel's row is the weighted sum of its candidates' feature rows,
-        # written by its own lanes (no atomics, no zero-initialised output)
+        # one thread per (voxel, lane): the voxel's row is the weighted sum of its candidates' feature rows
+        # (every voxel has one at least), written by its own lanes (no atomics, no zero-initialised output)
         m, lane = wp.tid()
         m += offset
         first = starts[m]
         last = first + counts[m]
+        q = order[first]
+        r = q // k
+        w = weights[q]
         c = lane
         while c < rows.shape[1]:  # while, not range(): cheaper loops on the CPU
-            out[m, c] = row_t()
+            out[m, c] = rows[r, c] * w
             c += lanes
-        i = first
+        i = first + 1
         while i < last:
             q = order[i]
             r = q // k
