@@ -136,35 +136,40 @@ def _shade(town: Town, prisms: Prisms, rgb: np.ndarray, style: np.ndarray, origi
     hy = origin[1] + np.sin(azimuth)[col] * s
     hz = origin[2] + rays.slope[i].ravel()[idx] * s
     prism = hits.prism.ravel()[idx]
-    colour = np.empty((idx.size, 3))
+    image = rays.sky[i].copy()
+    pixels = image.reshape(-1, 3)
 
     ground = np.flatnonzero(prism < 0)
     if ground.size:
         gx, gy = hx[ground], hy[ground]
         code = GroundTables.of(town).code(gx, gy)
-        surface_rgb, paint_rgb = mat.ground_rgb_table()
         paint = (code >> 2) & 3
-        base = np.where((paint > 0)[:, None], paint_rgb[paint], surface_rgb[code & 3])
-        colour[ground] = base * _texture(gx, gy)[:, None]
+        # one table: surface colours (rows 0-3), then paint colours (rows 4 + paint)
+        base = np.vstack(mat.ground_rgb_table())[np.where(paint > 0, 4 + paint, code & 3)]
+        pixels[idx[ground]] = np.clip(base * _texture(gx, gy)[:, None], 0, 255).astype(np.uint8)
 
     solid = np.flatnonzero(prism >= 0)
     if solid.size:
         p, face = prism[solid], hits.face.ravel()[idx[solid]]
-        base = rgb[p] * _SHADE_TABLE[face][:, None]
+        used = np.unique(p)  # shade only the prisms in view: [U, 3 faces, 3]
+        shaded = rgb[used][:, None, :] * _SHADE_TABLE[None, :, None]
+        base = shaded[np.searchsorted(used, p), face]
         z = hz[solid]
-        height = prisms.z1[p]
         st = style[p]
         wall = face != FACE_TOP
-        along = np.where(face == FACE_END, hy[solid], hx[solid])
-        floor_z = _frac(z / 3.2)
-        bay = _frac(along / 4.0)
-        window = ((st == mat.STYLE_BUILDING) & wall & (floor_z > 0.31) & (floor_z < 0.72) & (bay > 0.3)
-                  & (bay < 0.75))
-        glass = (st == mat.STYLE_VEHICLE) & wall & (z > 0.55 * height) & (z < 0.9 * height)
-        base[window | glass] = mat.GLASS_RGB
-        colour[solid] = base
-    image = rays.sky[i].copy()
-    image.reshape(-1, 3)[idx] = np.clip(colour, 0, 255).astype(np.uint8)
+        glass = (st == mat.STYLE_VEHICLE) & wall
+        if glass.any():
+            height = prisms.z1[p[glass]]
+            glass[glass] = (z[glass] > 0.55 * height) & (z[glass] < 0.9 * height)
+        building = np.flatnonzero((st == mat.STYLE_BUILDING) & wall)
+        if building.size:
+            b_face = face[building]
+            along = np.where(b_face == FACE_END, hy[solid[building]], hx[solid[building]])
+            floor_z = _frac(z[building] / 3.2)
+            bay = _frac(along / 4.0)
+            glass[building] = (floor_z > 0.31) & (floor_z < 0.72) & (bay > 0.3) & (bay < 0.75)
+        base[glass] = mat.GLASS_RGB
+        pixels[idx[solid]] = np.clip(base, 0, 255).astype(np.uint8)
     depth = np.full(z_cam.shape, np.inf, np.float32)
     depth.ravel()[idx] = z_cam.ravel()[idx]
     return image, depth
