@@ -43,14 +43,15 @@ def render_sweep(town: Town, prisms: Prisms, intensity: np.ndarray, lidar2global
     r_scale = np.sqrt(1 + slope ** 2)[None]
     rng_m = hits.s * r_scale
     keep = (rng_m <= config.max_range) & (rng.random(hits.s.shape) >= config.dropout)
-    flat = np.flatnonzero(keep)
-    noise = np.clip(rng.standard_normal(flat.size, dtype=np.float32) * config.noise_m, -2 * config.noise_m,
+    n = int(np.count_nonzero(keep))
+    noise = np.clip(rng.standard_normal(n, dtype=np.float32) * config.noise_m, -2 * config.noise_m,
                     2 * config.noise_m)
-    jitter = rng.random((2, flat.size), dtype=np.float32)
+    jitter = rng.random((2, n), dtype=np.float32)
     if renderer == "warp":
         from .lidar_warp import sweep_returns
-        return sweep_returns(GroundTables.of(town), origin, yaw, flat, hits.s, hits.prism, r_scale[0], phi, slope,
+        return sweep_returns(GroundTables.of(town), origin, yaw, keep, hits.s, hits.prism, r_scale[0], phi, slope,
                              noise, jitter, intensity, config.max_range)
+    flat = np.flatnonzero(keep)
     a_idx, k_idx = np.divmod(flat, config.beams)
     s = hits.s.ravel()[flat]
     r = rng_m.ravel()[flat]
