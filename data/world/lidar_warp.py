@@ -20,8 +20,8 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 @wp.kernel
 def returns_kernel(n_k: int, max_range: wp.float64, origin: wp.vec3d, cos_yaw: wp.float64, sin_yaw: wp.float64,
                    start: wp.array(dtype=wp.int64), keep: wp.array2d(dtype=wp.uint8),
-                   hit_s: wp.array2d(dtype=wp.float64), hit_prism: wp.array2d(dtype=wp.int64), r_scale: wp.array(dtype=wp.float64),
-                   cos_phi: wp.array(dtype=wp.float64), sin_phi: wp.array(dtype=wp.float64),
+                   hit_s: wp.array2d(dtype=wp.float64), hit_prism: wp.array2d(dtype=wp.int64),
+                   r_scale: wp.array(dtype=wp.float64), cos_phi: wp.array(dtype=wp.float64), sin_phi: wp.array(dtype=wp.float64),
                    slope: wp.array(dtype=wp.float64), noise: wp.array(dtype=wp.float32),
                    jitter: wp.array2d(dtype=wp.float32), intensity: wp.array(dtype=wp.float64),
                    surface_i: wp.array(dtype=wp.float64), paint_i: wp.array(dtype=wp.float64),
