@@ -21,15 +21,15 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 def returns_kernel(n_k: int, max_range: wp.float64, origin: wp.vec3d, cos_yaw: wp.float64, sin_yaw: wp.float64,
                    start: wp.array(dtype=wp.int64), keep: wp.array2d(dtype=wp.uint8),
                    hit_s: wp.array2d(dtype=wp.float64), hit_prism: wp.array2d(dtype=wp.int64),
-                   r_scale: wp.array(dtype=wp.float64), cos_phi: wp.array(dtype=wp.float64), sin_phi: wp.array(dtype=wp.float64),
-                   slope: wp.array(dtype=wp.float64), noise: wp.array(dtype=wp.float32),
-                   jitter: wp.array2d(dtype=wp.float32), intensity: wp.array(dtype=wp.float64),
-                   surface_i: wp.array(dtype=wp.float64), paint_i: wp.array(dtype=wp.float64),
-                   extent: wp.float64, scale: wp.float64, state_x: wp.array(dtype=wp.uint8),
-                   state_y: wp.array(dtype=wp.uint8), block_x: wp.array(dtype=wp.int16),
-                   block_y: wp.array(dtype=wp.int16), block_kind: wp.array2d(dtype=wp.int8),
-                   rules: wp.array3d(dtype=wp.uint16), points: wp.array2d(dtype=wp.float32),
-                   prism_out: wp.array(dtype=wp.int64)):
+                   r_scale: wp.array(dtype=wp.float64), cos_phi: wp.array(dtype=wp.float64),
+                   sin_phi: wp.array(dtype=wp.float64), slope: wp.array(dtype=wp.float64),
+                   noise: wp.array(dtype=wp.float32), jitter: wp.array2d(dtype=wp.float32),
+                   intensity: wp.array(dtype=wp.float64), surface_i: wp.array(dtype=wp.float64),
+                   paint_i: wp.array(dtype=wp.float64), extent: wp.float64, scale: wp.float64,
+                   state_x: wp.array(dtype=wp.uint8), state_y: wp.array(dtype=wp.uint8),
+                   block_x: wp.array(dtype=wp.int16), block_y: wp.array(dtype=wp.int16),
+                   block_kind: wp.array2d(dtype=wp.int8), rules: wp.array3d(dtype=wp.uint16),
+                   points: wp.array2d(dtype=wp.float32), prism_out: wp.array(dtype=wp.int64)):
     # one thread per fan a; its kept returns (in beam order) are points start[a]...
     a = wp.tid()
     i = int(start[a])
