@@ -150,6 +150,34 @@ def test_top_k_tie_rule():
         assert torch.equal(got.coords, ref.coords)
 
 
+@pytest.mark.parametrize("lanes", [1, 4])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_warp_top_k_lanes_signs_and_ties(monkeypatch, lanes, dtype):
+    """The Warp top-k (packed keys for float32, an insertion list for float64), one pixel a thread (the CUDA
+    layout) or several: negative values, signed zeros and ties keep the reference's bins and weights."""
+    import unilion.kernels.camera_lift.warp as warp_lift
+    monkeypatch.setattr(warp_lift, "pixel_lanes", lambda device, hw: lanes)
+    batch, cams, height, width = 1, 2, 10, 16
+    g = torch.Generator().manual_seed(3)
+    probs = (torch.randint(-3, 4, (batch, cams, 40, height, width), generator=g) / 4.0).to(dtype)
+    probs[probs == 0] = -0.0  # every zero negative but one bin's: -0.0 and +0.0 tie
+    probs[:, :, 5][probs[:, :, 5] == 0] = 0.0
+    probs[0, 0, :, 0, 0] = -0.5  # a pixel of equal negative values keeps its lowest bins
+    features = torch.randn(batch, cams, 8, height, width, generator=g, dtype=torch.float64).to(dtype)
+    cam2ego, intrinsics = surround_cameras(batch, cams, height, width)
+    results = []
+    for backend in ("warp", "reference"):
+        p, f = probs.clone().requires_grad_(), features.clone().requires_grad_()
+        out = lift(p, f, cam2ego, intrinsics, backend=backend, k=3)
+        out.features.backward(torch.ones_like(out.features))
+        results.append((out, p.grad, f.grad))
+    (got, got_dp, got_df), (want, want_dp, want_df) = results
+    assert got.num_voxels > 10
+    assert torch.equal(got.coords, want.coords)
+    for a, b in ((got.features, want.features), (got_dp, want_dp), (got_df, want_df)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
 # -- geometry against hand-computed points ---------------------------------------------------------------------
 
 def pixel_grid(height: int, width: int):

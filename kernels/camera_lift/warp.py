@@ -70,9 +70,11 @@ def bin_bits(depth_bins: int) -> int:
 
 
 def pixel_lanes(device: torch.device, hw: int) -> int:
-    """Pixels a lift thread handles: on the CPU up to 16 neighbours, walked in step so that the top-k runs on
-    lane vectors; on CUDA one, neighbouring threads reading neighbouring pixels."""
-    lanes = 1 if device.type == "cuda" else 16
+    """Pixels a lift thread handles: on the CPU up to 64 neighbours (a power of two dividing H*W), walked in
+    step so that the top-k runs on lane vectors and each bin's probabilities are whole cache lines (64 lanes
+    ran 2x faster than 16, and as fast as 16 on a transposed copy); on CUDA one, neighbouring threads reading
+    neighbouring pixels."""
+    lanes = 1 if device.type == "cuda" else 64
     while hw % lanes:
         lanes //= 2
     return lanes
@@ -351,9 +353,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     hw = height * width
     lanes = pixel_lanes(device, hw)
     packed = packed_top_k(depth_probs.dtype, depth_bins)
-    tiles = depth_probs.view(batch * cams, depth_bins, hw // lanes, lanes).permute(0, 2, 1, 3)
-    if lanes > 1:  # each thread then walks its pixels' bins through contiguous memory, which the CPU wants
-        tiles = tiles.contiguous()
+    tiles = depth_probs.view(batch * cams, depth_bins, hw // lanes, lanes).permute(0, 2, 1, 3)  # a view
     bits = tiles.view(torch.int32) if packed else torch.empty((0, 0, 0, lanes), dtype=torch.int32, device=device)
     kernel = _candidates_kernel(grid.k, _scalar_name(rows.dtype), lanes, packed)
     _launch_pixels(kernel, batch * cams * hw // lanes, 1,
