@@ -148,3 +148,18 @@ def test_renderer_is_validated_and_outside_the_cache_key(tmp_path) -> None:
     other = ProceduralDataset(tmp_path, num_scenes=1, config=dataclasses.replace(cfg, annotation_range=30.0))
     with pytest.raises(ValueError, match="different SceneConfig"):
         other[0]
+
+
+def test_bench_times_every_part_and_restores_the_renderer() -> None:
+    from unilion.bench import bench_world_render as bench
+    from unilion.data.world import scene as scene_module
+
+    before = scene_module.render_cameras
+    cfg = dataclasses.replace(SMALL, renderer="warp")
+    times = bench.time_scene(cfg, seed=2)
+    assert scene_module.render_cameras is before  # the timers are removed again
+    assert set(times) == {"total", *bench.PARTS}
+    assert all(times[p] > 0 for p in bench.PARTS[:-1])
+    assert times["other"] >= 0 and abs(sum(times[p] for p in bench.PARTS) - times["total"]) < 1e-9
+    table = bench.markdown({"warp": {"frame": [times], "scene": [times]}}, cfg.num_frames, "0.00 0.00 0.00")
+    assert table.count("| warp |") == 2 and "1.00x" in table
