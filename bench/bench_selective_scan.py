@@ -128,6 +128,33 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     return calls
 
 
+def kernel_breakdown(calls: dict[str, dict[str, Callable[[], None]]], device: str, repeat: int = 5) -> None:
+    """Print each Warp scan kernel's median time (ms) inside one fwd+bwd of every ``warp[...]`` plan."""
+    from unilion.kernels.selective_scan import warp as warp_scan
+
+    spans: dict[str, list[float]] = {}
+    real_launch, real_runtime_launch = warp_scan._launch, warp_scan.warp_runtime.launch
+
+    def timed(real: Callable[..., None]) -> Callable[..., None]:
+        def call(kernel, *args, **kwargs) -> None:
+            name = getattr(getattr(kernel, "func", None), "__name__", str(kernel))
+            spans.setdefault(name, []).append(time_ms(lambda: real(kernel, *args, **kwargs), device))
+        return call
+
+    for label, by_phase in calls.items():
+        if not label.startswith("warp["):
+            continue
+        spans.clear()
+        warp_scan._launch, warp_scan.warp_runtime.launch = timed(real_launch), timed(real_runtime_launch)
+        try:
+            for _ in range(repeat):
+                by_phase["fwd+bwd"]()
+        finally:
+            warp_scan._launch, warp_scan.warp_runtime.launch = real_launch, real_runtime_launch
+        parts = ", ".join(f"{name} {statistics.median(ms):.3f} ms x{len(ms) // repeat}" for name, ms in spans.items())
+        print(f"{label} kernels (fwd+bwd): {parts}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shape", type=int, nargs=4, default=[8, 256, 512, 16], metavar=("BATCH", "DIM", "L", "N"))
@@ -136,6 +163,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16", "float64"])
+    parser.add_argument("--kernel-times", action="store_true", help="per-kernel times of the --warp-plans")
     parser.add_argument("--layout", default="contiguous", choices=["contiguous", "time-major"],
                         help="of u, delta, z and the output gradient")
     parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[f]|seq",
@@ -168,6 +196,8 @@ def main() -> None:
             med = statistics.median(times[backend, p])
             row += f"{med:>19.3f} / {min(times[backend, p]):>7.3f} ({moved[p] / med / 1e6:>5.0f})"
         print(f"{backend:<14}{row}")
+    if args.kernel_times:
+        kernel_breakdown(calls, args.device)
 
 
 if __name__ == "__main__":
