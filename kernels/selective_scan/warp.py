@@ -66,7 +66,8 @@ class Plan:
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
         """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU."""
-        return Plan(True, CHUNK_CUDA, SUB_CUDA) if device.type == "cuda" else Plan(False, CHUNK, SUB_CPU)
+        # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build
+        return Plan(True, CHUNK_CUDA, SUB_CUDA, True) if device.type == "cuda" else Plan(False, CHUNK, SUB_CPU)
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
@@ -302,22 +303,26 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dt_sums[row * nchunks + item[2]] = total
 
     @wp.kernel(module="unique", module_options=options)
-    def carry_states(dim: int, nchunks: int, reverse: int, A: wp.array(dtype=vec),
-                     local: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar), initial: wp.array(dtype=vec),
-                     has_initial: int, carried: wp.array(dtype=vec)):
-        """Parallel pass 2, one thread per channel row (b * dim + d): carried[k] is what enters chunk k,
-        walking the chunks forwards (states) or backwards (reverse: dL/dh from the later steps)."""
-        row = wp.tid()
-        a = A[row % dim]
-        h = vec()
+    def carry_states(dim: int, nchunks: int, reverse: int, A: wp.array(dtype=scalar),
+                     local: wp.array(dtype=scalar), dt_sums: wp.array(dtype=scalar), initial: wp.array(dtype=scalar),
+                     has_initial: int, carried: wp.array(dtype=scalar)):
+        """Parallel pass 2, one thread per (channel row b * dim + d, state n): carried[k] is what enters chunk
+        k, walking the chunks forwards (states) or backwards (reverse: dL/dh from the later steps). Scalar
+        threads, n fastest: 16x the threads of a vector walk, and a half-warp reads a chunk's N-row at once."""
+        tid = wp.tid()
+        row = tid // n
+        s = tid % n
+        a = A[(row % dim) * n + s]
+        h = zero
         if has_initial != 0:
-            h = initial[row]
+            h = initial[tid]
         for i in range(nchunks):
             k = i
             if reverse != 0:
                 k = nchunks - 1 - i
-            carried[row * nchunks + k] = h
-            h = wp.cw_mul(vexp(dt_sums[row * nchunks + k] * a), h) + local[row * nchunks + k]
+            at = (row * nchunks + k) * n + s
+            carried[at] = h
+            h = exp1(dt_sums[row * nchunks + k] * a) * h + local[at]
 
     @wp.kernel(module="unique", module_options=options)
     def chunk_carries(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
@@ -577,10 +582,10 @@ def _carry(ks: Any, u: torch.Tensor, A: torch.Tensor, local: torch.Tensor, dt_su
     """Parallel pass 2: (batch, dim, chunks, N) what enters every chunk, from the chunks' local results."""
     batch, dim, nchunks, _ = local.shape
     carried = torch.empty_like(local)
-    warp_runtime.launch(ks.carry_states, batch * dim,
-                        [dim, nchunks, int(reverse), _rows(A, ks.vec), _rows(local, ks.vec), _flat(dt_sums),
-                         _rows(local if initial is None else initial.contiguous(), ks.vec), int(initial is not None),
-                         _rows(carried, ks.vec)], like=u)
+    warp_runtime.launch(ks.carry_states, batch * dim * local.shape[-1],
+                        [dim, nchunks, int(reverse), _flat(A), _flat(local), _flat(dt_sums),
+                         _flat(local if initial is None else initial.contiguous()), int(initial is not None),
+                         _flat(carried)], like=u)
     return carried
 
 
