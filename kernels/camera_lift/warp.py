@@ -1,8 +1,11 @@
 """Warp camera lift and depth projection.
 
-Lift: one fused kernel per (batch, camera, pixel) keeps the K most probable bins (an insertion list in
-registers, one pass over the D bins), unprojects them and writes each candidate's voxel key (-1 outside),
-kept bin and weight; the foundation's unique merges the keys; a counting sort groups the candidates by
+Lift: one fused kernel per (batch, camera, group of ``pixel_lanes`` neighbouring pixels: 64 on the CPU, 1 on
+CUDA) keeps each pixel's K most probable bins in one pass over the D bins, read in place in their
+(D, H*W) layout, unprojects them and writes each candidate's voxel key (-1 outside), kept bin and weight.
+The top-k of float32 probabilities runs on packed keys (probability bits and bin in one exact float64)
+through a max / min insertion over lane vectors, which the CPU vectorises; float64 keeps an insertion
+list. The foundation's unique merges the keys; a counting sort groups the candidates by
 voxel and one thread per voxel sums weight * feature rows (a gather: no float atomics, each output row
 written once). Backward: one kernel per pixel gathers its candidates' voxel gradients into the feature row
 and the probability gradients. Rows move as 16-byte (CUDA) or 32-byte (CPU) vectors.
@@ -91,7 +94,8 @@ def _candidates_kernel(k: int, scalar_name: str, lanes: int, packed: bool) -> An
     keys_t = wp.types.vector(length=lanes, dtype=wp.float64)
     best_keys_t = wp.types.matrix(shape=(k, lanes), dtype=wp.float64)
     # -march=native (CPU builds only) lets the lane vectors use the host's widest registers
-    options = {**_GEOMETRY_OPTIONS, "max_unroll": max(16, k, lanes), "cpu_compiler_flags": "-march=native"}
+    options = {**_GEOMETRY_OPTIONS, "max_unroll": max(16, k, lanes),
+               "cpu_compiler_flags": "-march=native -mprefer-vector-width=512"}
 
     @wp.func
     def write_candidates(t: int, bn: int, pix: int, best_bin: bins_t, params: wp.array2d(dtype=wp.float64),
