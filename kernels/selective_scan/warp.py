@@ -77,7 +77,7 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
-             fast_math: bool, parallel: bool) -> types.SimpleNamespace:
+             fast_math: bool, chunk_parallel: bool) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -99,7 +99,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         options["fast_math"] = True
     one = scalar(1.0)
     zero = scalar(0.0)
-    strided = parallel  # reads any strides; the sequential (CPU) schedule gets contiguous arrays, unit steps
+    strided = chunk_parallel  # reads any strides; the sequential (CPU) schedule gets contiguous arrays, unit steps
 
     @wp.func(inline=True)
     def exp_poly(x: scalar) -> scalar:
@@ -197,6 +197,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return x
 
     @wp.func(inline=True)
+    def step_dt(delta: wp.array(dtype=scalar), at: wp.vec2i, t: int, shift: scalar, use_softplus: int) -> scalar:
+        """delta_t (+ bias, softplus'd if asked) of one step: the chunk-parallel kernels compute the pointwise
+        factors per step (GPU threads need no time-vectorised chunk arrays, which would live in local memory)."""
+        x = delta[ix(at, t)] + shift
+        if use_softplus != 0:
+            x = softplus1(x)
+        return x
+
+    @wp.func(inline=True)
     def work_item(tid: int, batch: int, dim: int, length: int, batch_major: int, parallel: int) -> wp.vec4i:
         """-> (b, d, first chunk, end chunk) of thread ``tid``: one chunk (parallel) or all of them."""
         nchunks = (length + CHUNK - 1) // CHUNK
@@ -258,18 +267,28 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 states[row * nchunks + k] = h
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
-            dts = load_chunk(delta, pdelta, t0, t1, db)
-            if use_softplus != 0:
-                dts = map_softplus(dts)
-            if wp.static(gated):
-                gates = map_silu(load_chunk(z, pz, t0, t1, zero))
+            dts = chunk_steps()
+            if wp.static(not chunk_parallel):
+                dts = load_chunk(delta, pdelta, t0, t1, db)
+                if use_softplus != 0:
+                    dts = map_softplus(dts)
+                if wp.static(gated):
+                    gates = map_silu(load_chunk(z, pz, t0, t1, zero))
             for t in range(t0, t1):
-                dt = dts[t - t0]
+                dt = zero
+                if wp.static(chunk_parallel):
+                    dt = step_dt(delta, pdelta, t, db, use_softplus)
+                else:
+                    dt = dts[t - t0]
                 ut = u[ix(pu, t)]
                 h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
                 y = wp.dot(Ct[bc + t], h) + dd * ut
                 if wp.static(gated):
-                    y = y * gates[t - t0]
+                    if wp.static(chunk_parallel):
+                        zt = z[ix(pz, t)]
+                        y = y * zt * sigmoid1(zt)
+                    else:
+                        y = y * gates[t - t0]
                 out[ix(pout, t)] = y
         if item[3] == nchunks:
             last[row] = h
@@ -290,13 +309,11 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         nchunks = (length + CHUNK - 1) // CHUNK
         t0 = item[2] * CHUNK
         t1 = wp.min(t0 + CHUNK, length)
-        dts = load_chunk(delta, pdelta, t0, t1, bias[item[1]])
-        if use_softplus != 0:
-            dts = map_softplus(dts)
+        db = bias[item[1]]
         h = vec()
         total = zero
         for t in range(t0, t1):
-            dt = dts[t - t0]
+            dt = step_dt(delta, pdelta, t, db, use_softplus)
             h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
             total += dt
         ends[row * nchunks + item[2]] = h
@@ -343,20 +360,16 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         nchunks = (length + CHUNK - 1) // CHUNK
         t0 = item[2] * CHUNK
         t1 = wp.min(t0 + CHUNK, length)
-        dts = load_chunk(delta, pdelta, t0, t1, bias[item[1]])
-        if use_softplus != 0:
-            dts = map_softplus(dts)
-        gates = chunk_steps()
-        if wp.static(gated):
-            gates = map_silu(load_chunk(z, pz, t0, t1, zero))
+        db = bias[item[1]]
         carry = vec()
         total = zero
         for tr in range(t0, t1):
             t = t1 - 1 - (tr - t0)
             dy = dout[ix(pdout, t)]
             if wp.static(gated):
-                dy = dy * gates[t - t0]
-            dt = dts[t - t0]
+                zt = z[ix(pz, t)]
+                dy = dy * zt * sigmoid1(zt)
+            dt = step_dt(delta, pdelta, t, db, use_softplus)
             carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
             total += dt
         carries[row * nchunks + item[2]] = carry
