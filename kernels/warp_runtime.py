@@ -55,9 +55,11 @@ def array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return warp().from_torch(tensor, dtype=dtype, requires_grad=False)
 
 
-def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor) -> None:
-    """Launch ``kernel`` on ``like``'s device and, on CUDA, on PyTorch's current stream."""
-    warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream_of(like))
+def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int | None = None) -> None:
+    """Launch ``kernel`` on ``like``'s device and, on CUDA, on PyTorch's current stream (``block_dim``: threads
+    per block on CUDA, Warp's default when None)."""
+    warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream_of(like),
+                  block_dim=block_dim or 256)
 
 
 @contextlib.contextmanager

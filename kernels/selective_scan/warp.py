@@ -43,7 +43,7 @@ from unilion.kernels import warp_runtime
 CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHUNK states per channel)
 SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time (one sub-chunk per chunk)
 CHUNK_CUDA = 16      # CUDA: short chunks give (chunks x channels) threads enough to fill the GPU
-SUB_CUDA = 4         # CUDA: thread-local arrays live in (L1-cached) local memory, so keep them small
+SUB_CUDA = 2         # CUDA: a sub-chunk's states stay in registers (4 spills to local memory: bench/cuda_resources.py)
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 # Rows of the strides table a launch gets: (batch, dim, L) element strides of each per-step array.
 U, DELTA, Z, OUT, DOUT, DU, DDELTA, DZ = range(8)
@@ -377,7 +377,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
 
     @wp.kernel(module="unique", module_options=options)
     def scan_backward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
-                      batch_major: int, use_softplus: int, has_dlast: int, parallel: int,
+                      batch_major: int, use_softplus: int, has_dlast: int,
                       u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar), A: wp.array(dtype=vec),
                       Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                       z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar), states: wp.array(dtype=vec),
@@ -387,9 +387,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                       dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=vec),
                       dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar),
                       strides: wp.array(dtype=wp.vec3i)):
-        # parallel: ``dlast`` holds the carry entering every chunk (from ``carry_states``); the dA, dD and
-        # d(delta_bias) rows are per (channel, chunk)
-        item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
+        """Sequential backward: one thread per channel walks its chunks in reverse (``chunk_backward`` is the
+        chunk-parallel one)."""
+        item = work_item(wp.tid() + offset, batch, dim, length, batch_major, 0)
         pu = place(strides[U], item)
         pdelta = place(strides[DELTA], item)
         pz = place(strides[Z], item)
@@ -406,11 +406,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         nchunks = (length + CHUNK - 1) // CHUNK
         # carry = dL/dh_t arriving from step t + 1 (through exp(dt A)) or from the last state
         carry = vec()
-        out_row = row
-        if parallel != 0:
-            carry = dlast[row * nchunks + item[2]]
-            out_row = row * nchunks + item[2]
-        elif has_dlast != 0:
+        if has_dlast != 0:
             carry = dlast[row]
         dA_acc = vec()
         dD_acc = zero
@@ -487,11 +483,111 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     du[ix(pdu, t)] = dy * dd + dt * gb
                     dD_acc += dy * ut
                     carry = wp.cw_mul(decays[t - s0], g)
-        dA_rows[out_row] = dA_acc
-        dD_rows[out_row] = dD_acc
-        dbias_rows[out_row] = dbias_acc
+        dA_rows[row] = dA_acc
+        dD_rows[row] = dD_acc
+        dbias_rows[row] = dbias_acc
 
-    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, chunk_ends=chunk_ends,
+    @wp.func(inline=True)
+    def step_state(delta: wp.array(dtype=scalar), pdelta: wp.vec2i, u: wp.array(dtype=scalar), pu: wp.vec2i,
+                   Bt: wp.array(dtype=vec), bc: int, a: vec, db: scalar, use_softplus: int, t: int, h: vec) -> vec:
+        """h_t from h_(t-1)."""
+        dt = step_dt(delta, pdelta, t, db, use_softplus)
+        return wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
+
+    @wp.kernel(module="unique", module_options=options)
+    def chunk_backward(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
+                       use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
+                       A: wp.array(dtype=vec), Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec),
+                       D: wp.array(dtype=scalar), z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
+                       states: wp.array(dtype=vec), dout: wp.array(dtype=scalar), carries: wp.array(dtype=vec),
+                       du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
+                       dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dB_flat: wp.array(dtype=scalar),
+                       dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=vec),
+                       dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar),
+                       strides: wp.array(dtype=wp.vec3i)):
+        """Parallel backward, pass 3: each (chunk, channel) walks its chunk in reverse from the carry entering
+        it (``carries``, from ``carry_states``), one sub-chunk of ``sub`` steps at a time: the sub-chunk's start
+        state is recomputed from the chunk's saved start, its ``sub`` states are kept in registers (the
+        sub-chunk loops are unrolled, so the state rows have constant indices), the decays and pointwise
+        factors are recomputed per step. No thread-local arrays, so nothing goes to local memory on CUDA."""
+        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        pu = place(strides[U], item)
+        pdelta = place(strides[DELTA], item)
+        pz = place(strides[Z], item)
+        pdout = place(strides[DOUT], item)
+        pdu = place(strides[DU], item)
+        pddelta = place(strides[DDELTA], item)
+        pdz = place(strides[DZ], item)
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        bc = rows[2]
+        a = A[item[1]]
+        dd = D[item[1]]
+        db = bias[item[1]]
+        nchunks = (length + CHUNK - 1) // CHUNK
+        at = row * nchunks + item[2]
+        carry = carries[at]
+        start = states[at]
+        dA_acc = vec()
+        dD_acc = zero
+        dbias_acc = zero
+        hs = sub_rows()
+        t0 = item[2] * CHUNK
+        t1 = wp.min(t0 + CHUNK, length)
+        subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
+        for sr in range(subs):
+            s0 = t0 + (subs - 1 - sr) * sub
+            if s0 < t1:
+                h = start
+                for t in range(t0, s0):
+                    h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
+                for i in range(sub):
+                    if s0 + i < t1:
+                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
+                    hs[i] = h
+                for ir in range(sub):
+                    i = sub - 1 - ir
+                    t = s0 + i
+                    if t < t1:
+                        h = hs[i]
+                        x = delta[ix(pdelta, t)] + db
+                        dt = x
+                        dsp = one
+                        if use_softplus != 0:
+                            dt = softplus1(x)
+                            dsp = sigmoid1(x)
+                        ut = u[ix(pu, t)]
+                        bt = Bt[bc + t]
+                        ct = Ct[bc + t]
+                        dy = dout[ix(pdout, t)]
+                        if wp.static(gated):
+                            zt = z[ix(pz, t)]
+                            sg = sigmoid1(zt)
+                            dz[ix(pdz, t)] = dy * (wp.dot(ct, h) + dd * ut) * sg * (one + zt * (one - sg))
+                            dy = dy * zt * sg
+                        g = carry + dy * ct
+                        dtu = dt * ut
+                        if wp.static(tiled):
+                            wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dy * h), axis=1), offset=(bc + t) * n)
+                            wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g), axis=1), offset=(bc + t) * n)
+                        else:
+                            wp.atomic_add(dCt, bc + t, dy * h)
+                            wp.atomic_add(dBt, bc + t, dtu * g)
+                        gb = wp.dot(g, bt)
+                        ga = wp.cw_mul(g, h - dtu * bt)
+                        dA_acc = dA_acc + dt * ga
+                        ddx = (ut * gb + wp.dot(ga, a)) * dsp
+                        ddelta[ix(pddelta, t)] = ddx
+                        dbias_acc += ddx
+                        du[ix(pdu, t)] = dy * dd + dt * gb
+                        dD_acc += dy * ut
+                        carry = wp.cw_mul(vexp(dt * a), g)
+        dA_rows[at] = dA_acc
+        dD_rows[at] = dD_acc
+        dbias_rows[at] = dbias_acc
+
+    return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, chunk_backward=chunk_backward,
+                                 chunk_ends=chunk_ends,
                                  carry_states=carry_states, chunk_carries=chunk_carries, vec=vec,
                                  block_dim=BLOCK if tiled else 0)
 
@@ -667,23 +763,23 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     dA_rows = u.new_zeros(batch, dim, rows, n)
     dD_rows = u.new_zeros(batch, dim, rows)
     dbias_rows = u.new_zeros(batch, dim, rows)
+    outputs = [_span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _flat(dBt), _flat(dCt),
+               _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)]
     if parallel_launch:
         local = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         warp_runtime.launch(ks.chunk_carries, channels * nchunks,
                             [*sizes, arrays[1], arrays[2], arrays[4], arrays[6], arrays[7], _span(grad_out),
                              _rows(local, ks.vec), _flat(dt_sums), strides], like=u)
-        dlast = _carry(ks, u, A, local, dt_sums, grad_last, reverse=True)
-        threads = channels * nchunks
+        carries = _carry(ks, u, A, local, dt_sums, grad_last, reverse=True)
+        warp_runtime.launch(ks.chunk_backward, channels * nchunks,
+                            [*sizes, *arrays, _rows(saved, ks.vec), _span(grad_out), _rows(carries, ks.vec),
+                             *outputs, strides], like=u, block_dim=ks.block_dim or None)
     else:
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
-        threads = channels
-    _launch(ks.backward, threads, dim // groups,
-            [*sizes, int(grad_last is not None), int(parallel_launch), *arrays, _rows(saved, ks.vec),
-             _span(grad_out), _rows(dlast, ks.vec), _span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec),
-             _rows(dCt, ks.vec), _flat(dBt), _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows),
-             strides],
-            u, ks.block_dim)
+        _launch(ks.backward, channels, dim // groups,
+                [*sizes, int(grad_last is not None), *arrays, _rows(saved, ks.vec), _span(grad_out),
+                 _rows(dlast, ks.vec), *outputs, strides], u)
     return (du, ddelta, dA_rows.sum((0, 2)), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum((0, 2)) if D is not None else None, dz if z is not None else None,
             dbias_rows.sum((0, 2)) if delta_bias is not None else None)

@@ -1,0 +1,71 @@
+"""Registers and stack frame (local memory) of the Warp selective-scan CUDA kernels, compiled ahead of time
+for an sm_90 (H100/H200) card on a machine without a GPU (Warp's bundled NVRTC), read from the cubins'
+``.nv.info`` attributes. A non-zero stack frame means per-thread arrays or spills in local memory.
+
+    python bench/cuda_resources.py --plans 16x2 16x4 32x2
+"""
+
+from __future__ import annotations
+
+import argparse
+import struct
+import tempfile
+from pathlib import Path
+
+EIATTR_REGCOUNT, EIATTR_FRAME_SIZE = 0x2F, 0x11
+KERNELS = ("forward", "chunk_ends", "carry_states", "chunk_carries", "chunk_backward", "backward")
+
+
+def cubin_resources(path: Path) -> dict[str, int]:
+    """{"registers", "stack_bytes"} of the (single) kernel in a cubin: its EIATTR_REGCOUNT and
+    EIATTR_FRAME_SIZE entries (format 0x04: attribute, u16 size, then u32 symbol index and u32 value)."""
+    data = path.read_bytes()
+    shoff = struct.unpack_from("<Q", data, 0x28)[0]
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
+    sections = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize) for i in range(shnum)]
+    names = sections[shstrndx][4]
+    found = {"registers": -1, "stack_bytes": 0}
+    for sec in sections:
+        name = data[names + sec[0]: data.index(b"\0", names + sec[0])].decode()
+        if name != ".nv.info":
+            continue
+        off, end = sec[4], sec[4] + sec[5]
+        while off < end:
+            fmt, attr = data[off], data[off + 1]
+            if fmt == 0x04:
+                size = struct.unpack_from("<H", data, off + 2)[0]
+                if size >= 8 and attr in (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE):
+                    value = struct.unpack_from("<I", data, off + 8)[0]
+                    key = "registers" if attr == EIATTR_REGCOUNT else "stack_bytes"
+                    found[key] = max(found[key], value)
+                off += 4 + size
+            else:
+                off += 4
+    return found
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--plans", nargs="+", default=["16x2"], metavar="CHUNKxSUB")
+    parser.add_argument("--arch", type=int, default=90)
+    parser.add_argument("--n", type=int, default=16, help="state size")
+    args = parser.parse_args()
+    import warp as wp
+
+    from unilion.kernels.selective_scan import warp as warp_scan
+
+    wp.init()
+    print(f"{'plan':<8}{'kernel':<16}{'registers':>10}{'stack B':>9}")
+    for plan in args.plans:
+        chunk, sub = map(int, plan.split("x"))
+        ks = warp_scan._kernels(args.n, "float32", True, True, True, chunk, sub, True, True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in KERNELS:
+                paths = wp.compile_aot_module(getattr(ks, name).module, arch=args.arch, module_dir=f"{tmp}/{name}",
+                                              use_ptx=False)
+                found = cubin_resources(Path(paths[0]))
+                print(f"{plan:<8}{name:<16}{found['registers']:>10}{found['stack_bytes']:>9}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
