@@ -527,7 +527,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         nchunks = (length + CHUNK - 1) // CHUNK
         at = row * nchunks + item[2]
         carry = carries[at]
-        start = states[at]
         dA_acc = vec()
         dD_acc = zero
         dbias_acc = zero
@@ -538,7 +537,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         for sr in range(subs):
             s0 = t0 + (subs - 1 - sr) * sub
             if s0 < t1:
-                h = start
+                h = states[at]  # reloaded per sub-chunk (L1) rather than held in 16 registers
                 for t in range(t0, s0):
                     h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
                 for i in range(sub):
