@@ -4,7 +4,8 @@
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
 # STEPS (space-separated: tests ops scan mixer subm lift backbone backbone_ref) picks a subset; SCAN_BACKENDS the scan's backends
 # (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
-# SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times.
+# SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times; SCAN_ARGS more bench arguments
+# (e.g. --kernel-times).
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1
@@ -25,7 +26,7 @@ for name in $steps; do  # in the order given
     tests) step tests "${TESTS_TIMEOUT:-400}" python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-} ;;
     scan) step scan "${SCAN_TIMEOUT:-400}" bash -c "for layout in ${SCAN_LAYOUTS:-contiguous time-major}; do
       python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --layout \$layout \
-      --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 &&
+      --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 ${SCAN_ARGS:-} &&
       python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 --layout \$layout \
       --backends $scan_backends --repeat 7 --warmup 2; done" ;;
     ops) step ops 100 python3 bench/gpu.py --out "$OUT/ops.json" ;;
