@@ -42,7 +42,7 @@ from unilion.kernels import warp_runtime
 
 CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHUNK states per channel)
 SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time (one sub-chunk per chunk)
-CHUNK_CUDA = 16      # CUDA: short chunks give (chunks x channels) threads enough to fill the GPU
+CHUNK_CUDA = 32      # CUDA: chunks x channels threads fill the GPU; 32x2 beat 16x2 and 16x4 (bench/RESULTS.md)
 SUB_CUDA = 2         # CUDA: a sub-chunk's states stay in registers (4 spills to local memory: bench/cuda_resources.py)
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 # Rows of the strides table a launch gets: (batch, dim, L) element strides of each per-step array.
