@@ -2,7 +2,7 @@
 for an sm_90 (H100/H200) card on a machine without a GPU (Warp's bundled NVRTC), read from the cubins'
 ``.nv.info`` attributes. A non-zero stack frame means per-thread arrays or spills in local memory.
 
-    python bench/cuda_resources.py --plans 16x2 16x4 32x2
+    python bench/cuda_resources.py --plans 32x2 16x4 32x2s
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def cubin_resources(path: Path) -> dict[str, int]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--plans", nargs="+", default=["16x2"], metavar="CHUNKxSUB")
+    parser.add_argument("--plans", nargs="+", default=["32x2"], metavar="CHUNKxSUB[s]")
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--n", type=int, default=16, help="state size")
     args = parser.parse_args()
@@ -57,8 +57,8 @@ def main() -> None:
     wp.init()
     print(f"{'plan':<8}{'kernel':<16}{'registers':>10}{'stack B':>9}")
     for plan in args.plans:
-        chunk, sub = map(int, plan.split("x"))
-        ks = warp_scan._kernels(args.n, "float32", True, True, True, chunk, sub, True, True)
+        chunk, sub = map(int, plan.rstrip("s").split("x"))  # suffix s: Plan.keep_starts
+        ks = warp_scan._kernels(args.n, "float32", True, True, True, chunk, sub, True, True, plan.endswith("s"))
         with tempfile.TemporaryDirectory() as tmp:
             for name in KERNELS:
                 paths = wp.compile_aot_module(getattr(ks, name).module, arch=args.arch, module_dir=f"{tmp}/{name}",

@@ -58,6 +58,8 @@ class Plan:
     sub: int
     fast_math: bool = False  # CUDA: compile with fast math (exp as one ex2.approx; no effect on the CPU)
     block_reduce: bool = True  # CUDA backward: sum dB/dC over a block's channels before the atomics
+    keep_starts: bool = False  # chunk-parallel backward: keep the sub-chunk start states (thread-local memory)
+    #                            instead of recomputing each from the chunk start (quadratic in chunk / sub)
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -77,12 +79,12 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
-             fast_math: bool, chunk_parallel: bool) -> types.SimpleNamespace:
+             fast_math: bool, chunk_parallel: bool, keep_starts: bool = False) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
-    math (CUDA), and whether the schedule is chunk-parallel (whose kernels read per-step arrays of any
-    strides)."""
+    math (CUDA), whether the schedule is chunk-parallel (whose kernels read per-step arrays of any strides),
+    and whether its backward keeps the sub-chunk start states (``Plan.keep_starts``)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -534,12 +536,24 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         t0 = item[2] * CHUNK
         t1 = wp.min(t0 + CHUNK, length)
         subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
+        starts = sub_states()
+        if wp.static(keep_starts):
+            h = states[at]
+            for s in range(subs):
+                starts[s] = h
+                for i in range(sub):
+                    if t0 + s * sub + i < t1:
+                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t0 + s * sub + i, h)
         for sr in range(subs):
             s0 = t0 + (subs - 1 - sr) * sub
             if s0 < t1:
-                h = states[at]  # reloaded per sub-chunk (L1) rather than held in 16 registers
-                for t in range(t0, s0):
-                    h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
+                h = vec()
+                if wp.static(keep_starts):
+                    h = starts[subs - 1 - sr]
+                else:
+                    h = states[at]  # reloaded per sub-chunk (L1) rather than held in 16 registers
+                    for t in range(t0, s0):
+                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
                 for i in range(sub):
                     if s0 + i < t1:
                         h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
@@ -675,7 +689,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     cuda = u.device.type == "cuda"
     tiled = cuda and plan.block_reduce and (dim // groups) % BLOCK == 0
     ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
-                  cuda and plan.fast_math, plan.parallel)
+                  cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
