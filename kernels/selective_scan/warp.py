@@ -2,8 +2,8 @@
 
 The sequence is cut into chunks of ``chunk`` steps; a thread runs one channel (b, d) over one chunk or over
 all of them with its N-state in registers (an N-vector). The forward saves the state at the start of every
-chunk; the backward walks a chunk in reverse, recomputes its states from the saved start (into
-thread-local storage, in sub-chunks of ``sub`` steps) and runs the reverse recurrence over them. Memory:
+chunk; the backward walks a chunk in reverse, recomputes its states from the saved start (in sub-chunks of
+``sub`` steps) and runs the reverse recurrence over them. Memory:
 inputs, the (batch, dim, L / chunk, N) chunk states and the gradients; never the (batch, dim, L, N) state.
 The pointwise parts (bias + softplus of delta, the silu(z) gate and their derivatives) are fused in.
 
@@ -15,18 +15,22 @@ Two schedules (``Plan``):
   softplus/sigmoid/silu, computed over the chunk's steps into thread-local arrays before the recurrence.
 - chunk-parallel (CUDA): one thread per (chunk, channel), as a linear recurrence splits: a chunk run from a
   zero state ends in ``local_end``; the true end is ``local_end + exp(A * sum(dt)) * start``. Forward: (1)
-  every chunk's local end and sum(dt), (2) one thread per channel carries the states across the chunks,
-  (3) every chunk reruns from its true start and writes y. Backward likewise for the reverse carry dL/dh:
-  (1) every chunk's local carry from zero (needs only dy, C and dt), (2) the carry across chunks, (3) the
-  recompute-and-reverse pass of the sequential kernel on every chunk at once. dA, dD, d(delta_bias) are
-  summed per (channel, chunk) row and reduced after the launch.
+  every chunk's local end and sum(dt), (2) one thread per (channel, state) carries the states across the
+  chunks, (3) every chunk reruns from its true start and writes y. Backward likewise for the reverse carry
+  dL/dh: (1) every chunk's local carry from zero (needs only dy, C and dt), (2) the carry across chunks,
+  (3) ``chunk_backward``: every chunk recomputes its states from its saved start, a sub-chunk of ``sub``
+  steps at a time held in registers, and runs the reverse recurrence. These kernels compute the pointwise
+  factors per step and keep no per-thread arrays (nothing in CUDA local memory; ``bench/cuda_resources.py``
+  checks), and read u, delta, z, dy of any strides: time-major ones (the mixer's) load coalesced. dA, dD,
+  d(delta_bias) are summed per (channel, chunk) row and reduced after the launch.
 Shards and thread blocks hold whole (batch, group) blocks of one chunk, so the dB/dC rows a shard adds into
 (Warp's CPU atomics are plain adds) are its own; on CUDA a block of ``block`` channels of one (batch,
 group) sums its dB/dC with tile reductions before one atomic per state (when the group size allows;
 otherwise channels are numbered batch-fastest, so a warp's 32 threads add into 32 different batch rows).
 
-Layout handed to the kernels: u, delta, z, out and their gradients flat over (batch, dim, L); A as
-(dim,) N-vectors; B, C transposed to (batch, groups, L) rows of N-vectors; D, delta_bias (dim,).
+Layout handed to the kernels: u, delta, z, out and their gradients as flat spans with a (batch, dim, L) strides
+table (contiguous for the sequential schedule); A as (dim,) N-vectors; B, C transposed to (batch, groups, L)
+rows of N-vectors; D, delta_bias (dim,).
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
