@@ -8,7 +8,8 @@ Inputs as in the Mamba mixer: z, D, delta_bias, delta_softplus, one group of B/C
 bytes a pass must move at least (forward: read u, delta, z, B, C, write y; backward: read u, delta, z, dy,
 B, C, write du, ddelta, dz, dB, dC). ``--warp-plans`` also times the Warp kernels alone under other
 schedules (``CHUNKxSUB`` chunk-parallel, ``seq`` one thread per channel; suffixes ``f``: CUDA fast math, ``a``: dB/dC
-by plain atomics instead of block sums, ``s``: the backward keeps the sub-chunk start states).
+by plain atomics instead of block sums, ``s``: the backward keeps the sub-chunk start states, ``b``: the
+backward loops over the states outside the chunk's steps).
 ``--layout time-major`` hands u, delta, z and the output gradient over as transposed (batch, L, dim) tensors,
 as the mixer does (the Warp CUDA kernels read them in place, coalesced); ``contiguous`` as (batch, dim, L).
 """
@@ -109,10 +110,10 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     calls: dict[str, dict[str, Callable[[], None]]] = {}
     first = None
     for name in plans:
-        spec = name.rstrip("afs")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk starts
-        flags = name[len(spec):]
+        spec = name.rstrip("afsb")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk
+        flags = name[len(spec):]  # starts, b backward state by state
         chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
-        plan = warp_scan.Plan(spec != "seq", chunk, sub, "f" in flags, "a" not in flags, "s" in flags)
+        plan = warp_scan.Plan(spec != "seq", chunk, sub, "f" in flags, "a" not in flags, "s" in flags, "b" in flags)
         out, _, saved = warp_scan.forward(*args, True, plan)
         grads = warp_scan.backward(grad, None, *args, saved, plan)
         if first is None:
@@ -169,7 +170,7 @@ def main() -> None:
                         help="of u, delta, z and the output gradient")
     parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[f]|seq",
                         help="Warp schedules timed alone (suffixes f: CUDA fast math; a: dB/dC by plain atomics; "
-                             "s: backward keeps the sub-chunk starts)")
+                             "s: backward keeps the sub-chunk starts; b: backward state by state)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape

@@ -122,12 +122,14 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
         assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
 
 
-@pytest.mark.parametrize("chunk,sub,keep_starts", [(16, 4, False), (32, 8, False), (64, 64, False), (16, 4, True),
-                                                   (32, 2, True)])
+@pytest.mark.parametrize("chunk,sub,keep_starts,by_state", [(16, 4, False, False), (32, 8, False, False),
+                                                            (64, 64, False, False), (16, 4, True, False),
+                                                            (32, 2, True, False), (16, 1, False, True),
+                                                            (8, 1, False, True)])
 @pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
-def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, case):
+def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, case):
     """The CUDA schedule (one thread per (chunk, channel), carries across chunks), run on the CPU."""
     from unilion.kernels.selective_scan import reference, warp
 
@@ -135,7 +137,7 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
     B, C = (x[k] if case.groups else x[k].unsqueeze(1) for k in ("B", "C"))
     args = (x["u"], x["delta"], x["A"], B.contiguous(), C.contiguous(), x["D"], x["z"], x["delta_bias"],
             case.softplus)
-    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts)
+    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state)
     out, last, saved = warp.forward(*args, True, plan)
     ref_out, ref_last, ref_saved = reference.forward(*args, True)
     assert saved.shape == (case.batch, case.dim, math.ceil(case.length / chunk), case.n)

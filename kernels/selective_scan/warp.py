@@ -64,6 +64,8 @@ class Plan:
     block_reduce: bool = True  # CUDA backward: sum dB/dC over a block's channels before the atomics
     keep_starts: bool = False  # chunk-parallel backward: keep the sub-chunk start states (thread-local memory)
     #                            instead of recomputing each from the chunk start (quadratic in chunk / sub)
+    by_state: bool = False  # chunk-parallel backward: loop over the N states outside the chunk's (unrolled)
+    #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -83,12 +85,13 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
-             fast_math: bool, chunk_parallel: bool, keep_starts: bool = False) -> types.SimpleNamespace:
+             fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False
+             ) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
     math (CUDA), whether the schedule is chunk-parallel (whose kernels read per-step arrays of any strides),
-    and whether its backward keeps the sub-chunk start states (``Plan.keep_starts``)."""
+    and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -98,7 +101,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
-    options = {"enable_backward": False, "max_unroll": max(16, n)}
+    # by_state unrolls a chunk's steps (its per-step rows then live in registers)
+    options = {"enable_backward": False, "max_unroll": max(16, n, chunk if by_state else 0)}
     if not cuda:
         options["cpu_compiler_flags"] = _CPU_FLAGS
     elif fast_math:
@@ -603,7 +607,113 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dD_rows[at] = dD_acc
         dbias_rows[at] = dbias_acc
 
+    @wp.kernel(module="unique", module_options=options)
+    def chunk_backward_states(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
+                              use_softplus: int, states_n: int, u: wp.array(dtype=scalar),
+                              delta: wp.array(dtype=scalar), A: wp.array(dtype=scalar), Bt: wp.array(dtype=scalar),
+                              Ct: wp.array(dtype=scalar), D: wp.array(dtype=scalar), z: wp.array(dtype=scalar),
+                              bias: wp.array(dtype=scalar), states: wp.array(dtype=scalar),
+                              dout: wp.array(dtype=scalar), carries: wp.array(dtype=scalar),
+                              du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
+                              dB_flat: wp.array(dtype=scalar), dC_flat: wp.array(dtype=scalar),
+                              dA_rows: wp.array(dtype=scalar), dD_rows: wp.array(dtype=scalar),
+                              dbias_rows: wp.array(dtype=scalar), strides: wp.array(dtype=wp.vec3i)):
+        """Parallel backward, pass 3, state by state: each (chunk, channel) loads its chunk's per-step factors
+        once, then for every state n (a rolled loop over ``states_n``) recomputes that state's CHUNK scalar
+        states from the chunk's saved start and runs its reverse recurrence, accumulating the sums over n
+        that du, ddelta and dz need per step. The chunk's steps are unrolled, so every per-step row has a
+        constant index and stays in registers; A, B, C, states, carries and dA are flat scalars."""
+        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        pu = place(strides[U], item)
+        pdelta = place(strides[DELTA], item)
+        pz = place(strides[Z], item)
+        pdout = place(strides[DOUT], item)
+        pdu = place(strides[DU], item)
+        pddelta = place(strides[DDELTA], item)
+        pdz = place(strides[DZ], item)
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        bc = rows[2]
+        d = item[1]
+        dd = D[d]
+        db = bias[d]
+        nchunks = (length + CHUNK - 1) // CHUNK
+        at = row * nchunks + item[2]
+        t0 = item[2] * CHUNK
+        t1 = wp.min(t0 + CHUNK, length)
+        dts = chunk_steps()
+        dsps = chunk_steps()
+        us = chunk_steps()
+        dys = chunk_steps()
+        gb = chunk_steps()
+        gaa = chunk_steps()
+        yc = chunk_steps()
+        hs = chunk_steps()
+        for i in range(CHUNK):
+            dsps[i] = one
+            if t0 + i < t1:
+                t = t0 + i
+                x = delta[ix(pdelta, t)] + db
+                dts[i] = x
+                if use_softplus != 0:
+                    dts[i] = softplus1(x)
+                    dsps[i] = sigmoid1(x)
+                us[i] = u[ix(pu, t)]
+                dy = dout[ix(pdout, t)]
+                if wp.static(gated):
+                    zt = z[ix(pz, t)]
+                    dy = dy * zt * sigmoid1(zt)
+                dys[i] = dy
+        for s in range(states_n):
+            a = A[d * states_n + s]
+            h = states[at * states_n + s]
+            for i in range(CHUNK):
+                if t0 + i < t1:
+                    h = exp1(dts[i] * a) * h + dts[i] * us[i] * Bt[(bc + t0 + i) * states_n + s]
+                hs[i] = h
+            carry = carries[at * states_n + s]
+            dA_s = zero
+            for ir in range(CHUNK):
+                i = CHUNK - 1 - ir
+                if t0 + i < t1:
+                    t = t0 + i
+                    b = Bt[(bc + t) * states_n + s]
+                    c = Ct[(bc + t) * states_n + s]
+                    h = hs[i]
+                    yc[i] = yc[i] + c * h
+                    g = carry + dys[i] * c
+                    dtu = dts[i] * us[i]
+                    if wp.static(tiled):
+                        wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dys[i] * h)), offset=(bc + t) * states_n + s)
+                        wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g)), offset=(bc + t) * states_n + s)
+                    else:
+                        wp.atomic_add(dC_flat, (bc + t) * states_n + s, dys[i] * h)
+                        wp.atomic_add(dB_flat, (bc + t) * states_n + s, dtu * g)
+                    gb[i] = gb[i] + g * b
+                    ga = g * (h - dtu * b)
+                    dA_s += dts[i] * ga
+                    gaa[i] = gaa[i] + ga * a
+                    carry = exp1(dts[i] * a) * g
+            dA_rows[at * states_n + s] = dA_s
+        dD_acc = zero
+        dbias_acc = zero
+        for i in range(CHUNK):
+            if t0 + i < t1:
+                t = t0 + i
+                if wp.static(gated):
+                    zt = z[ix(pz, t)]
+                    sg = sigmoid1(zt)
+                    dz[ix(pdz, t)] = dout[ix(pdout, t)] * (yc[i] + dd * us[i]) * sg * (one + zt * (one - sg))
+                ddx = (us[i] * gb[i] + gaa[i]) * dsps[i]
+                ddelta[ix(pddelta, t)] = ddx
+                dbias_acc += ddx
+                du[ix(pdu, t)] = dys[i] * dd + dts[i] * gb[i]
+                dD_acc += dys[i] * us[i]
+        dD_rows[at] = dD_acc
+        dbias_rows[at] = dbias_acc
+
     return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, chunk_backward=chunk_backward,
+                                 chunk_backward_states=chunk_backward_states,
                                  chunk_ends=chunk_ends,
                                  carry_states=carry_states, chunk_carries=chunk_carries, vec=vec,
                                  block_dim=BLOCK if tiled else 0)
@@ -693,7 +803,8 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     cuda = u.device.type == "cuda"
     tiled = cuda and plan.block_reduce and (dim // groups) % BLOCK == 0
     ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
-                  cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts)
+                  cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
+                  plan.parallel and plan.by_state)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
@@ -789,9 +900,17 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                             [*sizes, arrays[1], arrays[2], arrays[4], arrays[6], arrays[7], _span(grad_out),
                              _rows(local, ks.vec), _flat(dt_sums), strides], like=u)
         carries = _carry(ks, u, A, local, dt_sums, grad_last, reverse=True)
-        warp_runtime.launch(ks.chunk_backward, channels * nchunks,
-                            [*sizes, *arrays, _rows(saved, ks.vec), _span(grad_out), _rows(carries, ks.vec),
-                             *outputs, strides], like=u, block_dim=ks.block_dim or None)
+        if plan.by_state:
+            flat = [_flat(t) for t in (A, B.transpose(-1, -2).contiguous(), C.transpose(-1, -2).contiguous())]
+            warp_runtime.launch(ks.chunk_backward_states, channels * nchunks,
+                                [*sizes, n, arrays[0], arrays[1], *flat, arrays[5], arrays[6], arrays[7], _flat(saved),
+                                 _span(grad_out), _flat(carries), _span(du), _span(ddelta), _span(dz), _flat(dBt),
+                                 _flat(dCt), _flat(dA_rows), _flat(dD_rows), _flat(dbias_rows), strides],
+                                like=u, block_dim=ks.block_dim or None)
+        else:
+            warp_runtime.launch(ks.chunk_backward, channels * nchunks,
+                                [*sizes, *arrays, _rows(saved, ks.vec), _span(grad_out), _rows(carries, ks.vec),
+                                 *outputs, strides], like=u, block_dim=ks.block_dim or None)
     else:
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
         _launch(ks.backward, channels, dim // groups,
