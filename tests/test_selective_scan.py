@@ -122,7 +122,8 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
         assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
 
 
-@pytest.mark.parametrize("chunk,sub,keep_starts,by_state", [(16, 4, False, False), (32, 8, False, False),
+@pytest.mark.parametrize("chunk,sub,keep_starts,by_state", [(16, 4, False, False), (32, 2, False, False),
+                                                            (32, 8, False, False),
                                                             (64, 64, False, False), (16, 4, True, False),
                                                             (32, 2, True, False), (16, 1, False, True),
                                                             (8, 1, False, True)])
@@ -130,7 +131,8 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
 def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, case):
-    """The CUDA schedule (one thread per (chunk, channel), carries across chunks), run on the CPU."""
+    """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 32x2 is the CUDA default), run
+    on the CPU."""
     from unilion.kernels.selective_scan import reference, warp
 
     x = make_inputs(case, dtype=torch.float64, seed=5)
