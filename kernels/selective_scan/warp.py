@@ -194,16 +194,24 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return x
 
     @wp.func(inline=True)
+    def silu1(x: scalar) -> scalar:
+        return x * sigmoid1(x)
+
+    @wp.func(inline=True)
+    def dsilu1(x: scalar) -> scalar:
+        sg = sigmoid1(x)
+        return sg * (one + x * (one - sg))
+
+    @wp.func(inline=True)
     def map_silu(x: chunk_steps) -> chunk_steps:
         for i in range(CHUNK):
-            x[i] = x[i] * sigmoid1(x[i])
+            x[i] = silu1(x[i])
         return x
 
     @wp.func(inline=True)
     def map_dsilu(x: chunk_steps) -> chunk_steps:
         for i in range(CHUNK):
-            sg = sigmoid1(x[i])
-            x[i] = sg * (one + x[i] * (one - sg))
+            x[i] = dsilu1(x[i])
         return x
 
     @wp.func(inline=True)
@@ -214,6 +222,13 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         if use_softplus != 0:
             x = softplus1(x)
         return x
+
+    @wp.func(inline=True)
+    def step_state(delta: wp.array(dtype=scalar), pdelta: wp.vec2i, u: wp.array(dtype=scalar), pu: wp.vec2i,
+                   Bt: wp.array(dtype=vec), bc: int, a: vec, db: scalar, use_softplus: int, t: int, h: vec) -> vec:
+        """h_t from h_(t-1)."""
+        dt = step_dt(delta, pdelta, t, db, use_softplus)
+        return wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
 
     @wp.func(inline=True)
     def work_item(tid: int, batch: int, dim: int, length: int, batch_major: int, parallel: int) -> wp.vec4i:
@@ -230,10 +245,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return wp.vec4i(bd[0], bd[1], k_lo, k_hi)
 
     @wp.func(inline=True)
-    def offsets(item: wp.vec4i, dim: int, length: int, group_size: int, groups: int) -> wp.vec3i:
-        """-> (row b * dim + d, unused, its first row in Bt/Ct) of a work item."""
-        row = item[0] * dim + item[1]
-        return wp.vec3i(row, 0, (item[0] * groups + item[1] // group_size) * length)
+    def offsets(item: wp.vec4i, dim: int, length: int, group_size: int, groups: int) -> wp.vec2i:
+        """-> (row b * dim + d, its first row in Bt/Ct) of a work item."""
+        return wp.vec2i(item[0] * dim + item[1], (item[0] * groups + item[1] // group_size) * length)
+
+    @wp.func(inline=True)
+    def chunk_span(item: wp.vec4i, length: int) -> wp.vec2i:
+        """-> (first step, end step) of a chunk-parallel work item's chunk."""
+        t0 = item[2] * CHUNK
+        return wp.vec2i(t0, wp.min(t0 + CHUNK, length))
 
     @wp.func(inline=True)
     def place(strides: wp.vec3i, item: wp.vec4i) -> wp.vec2i:
@@ -263,7 +283,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pout = place(strides[OUT], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[2]
+        bc = rows[1]
         a = A[item[1]]
         dd = D[item[1]]
         db = bias[item[1]]
@@ -296,7 +316,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 if wp.static(gated):
                     if wp.static(chunk_parallel):
                         zt = z[ix(pz, t)]
-                        y = y * zt * sigmoid1(zt)
+                        y = y * silu1(zt)
                     else:
                         y = y * gates[t - t0]
                 out[ix(pout, t)] = y
@@ -314,11 +334,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pdelta = place(strides[DELTA], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[2]
+        bc = rows[1]
         a = A[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
-        t0 = item[2] * CHUNK
-        t1 = wp.min(t0 + CHUNK, length)
+        span = chunk_span(item, length)
+        t0 = span[0]
+        t1 = span[1]
         db = bias[item[1]]
         h = vec()
         total = zero
@@ -365,11 +386,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pdout = place(strides[DOUT], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[2]
+        bc = rows[1]
         a = A[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
-        t0 = item[2] * CHUNK
-        t1 = wp.min(t0 + CHUNK, length)
+        span = chunk_span(item, length)
+        t0 = span[0]
+        t1 = span[1]
         db = bias[item[1]]
         carry = vec()
         total = zero
@@ -378,7 +400,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             dy = dout[ix(pdout, t)]
             if wp.static(gated):
                 zt = z[ix(pz, t)]
-                dy = dy * zt * sigmoid1(zt)
+                dy = dy * silu1(zt)
             dt = step_dt(delta, pdelta, t, db, use_softplus)
             carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
             total += dt
@@ -409,7 +431,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pdz = place(strides[DZ], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[2]
+        bc = rows[1]
         a = A[item[1]]
         dd = D[item[1]]
         db = bias[item[1]]
@@ -497,13 +519,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dD_rows[row] = dD_acc
         dbias_rows[row] = dbias_acc
 
-    @wp.func(inline=True)
-    def step_state(delta: wp.array(dtype=scalar), pdelta: wp.vec2i, u: wp.array(dtype=scalar), pu: wp.vec2i,
-                   Bt: wp.array(dtype=vec), bc: int, a: vec, db: scalar, use_softplus: int, t: int, h: vec) -> vec:
-        """h_t from h_(t-1)."""
-        dt = step_dt(delta, pdelta, t, db, use_softplus)
-        return wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
-
     @wp.kernel(module="unique", module_options=options)
     def chunk_backward(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
                        use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
@@ -530,7 +545,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pdz = place(strides[DZ], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[2]
+        bc = rows[1]
         a = A[item[1]]
         dd = D[item[1]]
         db = bias[item[1]]
@@ -541,8 +556,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dD_acc = zero
         dbias_acc = zero
         hs = sub_rows()
-        t0 = item[2] * CHUNK
-        t1 = wp.min(t0 + CHUNK, length)
+        span = chunk_span(item, length)
+        t0 = span[0]
+        t1 = span[1]
         subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
         starts = sub_states()
         if wp.static(keep_starts):
@@ -583,9 +599,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         dy = dout[ix(pdout, t)]
                         if wp.static(gated):
                             zt = z[ix(pz, t)]
-                            sg = sigmoid1(zt)
-                            dz[ix(pdz, t)] = dy * (wp.dot(ct, h) + dd * ut) * sg * (one + zt * (one - sg))
-                            dy = dy * zt * sg
+                            dz[ix(pdz, t)] = dy * (wp.dot(ct, h) + dd * ut) * dsilu1(zt)
+                            dy = dy * silu1(zt)
                         g = carry + dy * ct
                         dtu = dt * ut
                         if wp.static(tiled):
@@ -633,14 +648,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pdz = place(strides[DZ], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[2]
+        bc = rows[1]
         d = item[1]
         dd = D[d]
         db = bias[d]
         nchunks = (length + CHUNK - 1) // CHUNK
         at = row * nchunks + item[2]
-        t0 = item[2] * CHUNK
-        t1 = wp.min(t0 + CHUNK, length)
+        span = chunk_span(item, length)
+        t0 = span[0]
+        t1 = span[1]
         dts = chunk_steps()
         dsps = chunk_steps()
         us = chunk_steps()
@@ -662,7 +678,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 dy = dout[ix(pdout, t)]
                 if wp.static(gated):
                     zt = z[ix(pz, t)]
-                    dy = dy * zt * sigmoid1(zt)
+                    dy = dy * silu1(zt)
                 dys[i] = dy
         for s in range(states_n):
             a = A[d * states_n + s]
@@ -702,8 +718,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 t = t0 + i
                 if wp.static(gated):
                     zt = z[ix(pz, t)]
-                    sg = sigmoid1(zt)
-                    dz[ix(pdz, t)] = dout[ix(pdout, t)] * (yc[i] + dd * us[i]) * sg * (one + zt * (one - sg))
+                    dz[ix(pdz, t)] = dout[ix(pdout, t)] * (yc[i] + dd * us[i]) * dsilu1(zt)
                 ddx = (us[i] * gb[i] + gaa[i]) * dsps[i]
                 ddelta[ix(pddelta, t)] = ddx
                 dbias_acc += ddx
@@ -775,9 +790,16 @@ def _span(t: torch.Tensor) -> Any:
 
 def _strides_table(like: torch.Tensor, tensors: dict[int, torch.Tensor | None]) -> Any:
     """The (8,) vec3i strides table of a launch: row ``slot`` = tensors[slot].stride() (u's where absent)."""
-    wp = warp_runtime.warp()
-    rows = [(tensors.get(slot) if tensors.get(slot) is not None else like).stride() for slot in range(8)]
-    return warp_runtime.array(torch.tensor(rows, dtype=torch.int32).to(like.device), dtype=wp.vec3i)
+    rows = tuple((tensors.get(slot) if tensors.get(slot) is not None else like).stride() for slot in range(8))
+    return _device_strides(rows, like.device)[1]
+
+
+@functools.lru_cache(maxsize=64)
+def _device_strides(rows: tuple[tuple[int, ...], ...], device: torch.device) -> tuple[torch.Tensor, Any]:
+    """A strides table on ``device``, built once per layout (a host-to-device copy per launch would sync);
+    the tensor is kept with its Warp view."""
+    table = torch.tensor(rows, dtype=torch.int32).to(device)
+    return table, warp_runtime.array(table, dtype=warp_runtime.warp().vec3i)
 
 
 def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
