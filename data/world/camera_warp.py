@@ -12,7 +12,7 @@ import numpy as np
 from . import materials as mat
 from .camera import _SHADE_TABLE, CameraRays
 from .ground_tables import GroundTables
-from .ground_tables_warp import ground_code, table_arrays
+from .ground_tables_warp import GroundTablesWarp, ground_code, warp_tables
 from .prisms import Prisms
 from .raycast import FACE_END, FACE_TOP, FanPairs
 from .raycast_warp import resolve_fan, warp_array, wp
@@ -58,10 +58,7 @@ def cameras_kernel(n_w: int, far: wp.float64, origin: wp.array2d(dtype=wp.float6
                    hit_face: wp.array2d(dtype=wp.int8), rgb: wp.array2d(dtype=wp.float64),
                    style: wp.array(dtype=wp.int64), height: wp.array(dtype=wp.float64),
                    shade: wp.array(dtype=wp.float64), glass: wp.vec3d, surface_rgb: wp.array2d(dtype=wp.float64),
-                   paint_rgb: wp.array2d(dtype=wp.float64), extent: wp.float64, scale: wp.float64,
-                   state_x: wp.array(dtype=wp.uint8), state_y: wp.array(dtype=wp.uint8),
-                   block_x: wp.array(dtype=wp.int16), block_y: wp.array(dtype=wp.int16),
-                   block_kind: wp.array2d(dtype=wp.int8), rules: wp.array3d(dtype=wp.uint16),
+                   paint_rgb: wp.array2d(dtype=wp.float64), ground: GroundTablesWarp,
                    images: wp.array4d(dtype=wp.uint8), depth: wp.array3d(dtype=wp.float32)):
     # one thread per column a = camera * W + u; fans are rows of slope / hit_* / sky ([6W, H])
     a = wp.tid()
@@ -87,7 +84,7 @@ def cameras_kernel(n_w: int, far: wp.float64, origin: wp.array2d(dtype=wp.float6
             p = int(hit_prism[a, v])
             col = wp.vec3d()
             if p < 0:
-                code = ground_code(hx, hy, extent, scale, state_x, state_y, block_x, block_y, block_kind, rules)
+                code = ground_code(hx, hy, ground)
                 paint = (code >> 2) & 3
                 surface = code & 3
                 tex = texture(hx, hy)
@@ -159,6 +156,6 @@ def shade_cameras(town: Town, prisms: Prisms, rgb: np.ndarray, style: np.ndarray
         warp_array(pair_prism, i64), warp_array(scratch[0], f64), warp_array(scratch[1], i64),
         warp_array(scratch[2], wp.int8), warp_array(np.asarray(rgb, np.float64), f64),
         warp_array(np.asarray(style, np.int64), i64), warp_array(prisms.z1, f64), warp_array(_SHADE_TABLE, f64),
-        wp.vec3d(*mat.GLASS_RGB), warp_array(surface_rgb, f64), warp_array(paint_rgb, f64), *table_arrays(table),
+        wp.vec3d(*mat.GLASS_RGB), warp_array(surface_rgb, f64), warp_array(paint_rgb, f64), warp_tables(table),
         warp_array(images, wp.uint8), warp_array(depth, f32)])
     return images, depth

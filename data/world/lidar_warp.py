@@ -10,7 +10,7 @@ half to even (``np.round``) and contraction is off: points are bit-identical to 
 import numpy as np
 
 from .ground_tables import GroundTables
-from .ground_tables_warp import ground_code, table_arrays
+from .ground_tables_warp import GroundTablesWarp, ground_code, warp_tables
 from .materials import ground_intensity_table
 from .raycast_warp import warp_array, wp
 
@@ -25,10 +25,7 @@ def returns_kernel(n_k: int, max_range: wp.float64, origin: wp.vec3d, cos_yaw: w
                    sin_phi: wp.array(dtype=wp.float64), slope: wp.array(dtype=wp.float64),
                    noise: wp.array(dtype=wp.float32), jitter: wp.array2d(dtype=wp.float32),
                    intensity: wp.array(dtype=wp.float64), surface_i: wp.array(dtype=wp.float64),
-                   paint_i: wp.array(dtype=wp.float64), extent: wp.float64, scale: wp.float64,
-                   state_x: wp.array(dtype=wp.uint8), state_y: wp.array(dtype=wp.uint8),
-                   block_x: wp.array(dtype=wp.int16), block_y: wp.array(dtype=wp.int16),
-                   block_kind: wp.array2d(dtype=wp.int8), rules: wp.array3d(dtype=wp.uint16),
+                   paint_i: wp.array(dtype=wp.float64), ground: GroundTablesWarp,
                    points: wp.array2d(dtype=wp.float32), prism_out: wp.array(dtype=wp.int64)):
     # one thread per fan a; its kept returns (in beam order) are points start[a]...
     a = wp.tid()
@@ -53,8 +50,7 @@ def returns_kernel(n_k: int, max_range: wp.float64, origin: wp.vec3d, cos_yaw: w
                 base = intensity[p]
             else:
                 code = ground_code(origin[0] + cos_yaw * sx - sin_yaw * sy,
-                               origin[1] + sin_yaw * sx + cos_yaw * sy, extent, scale, state_x, state_y, block_x,
-                               block_y, block_kind, rules)
+                               origin[1] + sin_yaw * sx + cos_yaw * sy, ground)
                 paint = (code >> 2) & 3
                 if paint > 0:
                     base = paint_i[paint]
@@ -90,6 +86,6 @@ def sweep_returns(table: GroundTables, origin: np.ndarray, yaw: float, keep: np.
             warp_array(hit_prism, wp.int64), warp_array(r_scale, f64), warp_array(np.cos(phi), f64),
             warp_array(np.sin(phi), f64), warp_array(slope, f64), warp_array(noise, wp.float32),
             warp_array(jitter, wp.float32), warp_array(np.asarray(intensity, np.float64), f64),
-            warp_array(surface_i, f64), warp_array(paint_i, f64), *table_arrays(table),
+            warp_array(surface_i, f64), warp_array(paint_i, f64), warp_tables(table),
             warp_array(points, wp.float32), warp_array(prism, wp.int64)])
     return points, prism
