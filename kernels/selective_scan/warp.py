@@ -937,7 +937,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
         _launch(ks.backward, channels, dim // groups,
                 [*sizes, int(grad_last is not None), *arrays, _rows(saved, ks.vec), _span(grad_out),
-                 _rows(dlast, ks.vec), *outputs, strides], u)
+                 _rows(dlast, ks.vec), *outputs, strides], u, ks.block_dim)
     return (du, ddelta, dA_rows.sum((0, 2)), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum((0, 2)) if D is not None else None, dz if z is not None else None,
             dbias_rows.sum((0, 2)) if delta_bias is not None else None)
