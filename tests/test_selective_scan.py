@@ -45,6 +45,8 @@ CASES = [
     Case(130, 4, z=False, D=False, softplus=False),
     Case(130, 1, last=False, groups=4),
     Case(130, 16, groups=2, batch=2, dim=64),   # 32 channels per group: CUDA's block-reduced dB/dC
+    Case(70, 4, z=False, batch=1, dim=32),      # ... whose warp shuffles also fold lane groups at N < 16
+    Case(40, 2, groups=2, batch=1, dim=64),
     Case(2048, 16, batch=1, dim=4),
     Case(2048, 4, z=False, bias=False, groups=2, batch=1, dim=4, last=False),
 ]

@@ -66,6 +66,8 @@ class Plan:
     #                            instead of recomputing each from the chunk start (quadratic in chunk / sub)
     by_state: bool = False  # chunk-parallel backward: loop over the N states outside the chunk's (unrolled)
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
+    shuffle: bool = True  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
+    #                       than tile sums
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -80,13 +82,21 @@ class Plan:
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
 
+# x from the lane ``lane ^ lanes`` of the warp (CUDA; the CPU never calls it: its launches are one thread wide)
+_SHFL_XOR = """
+#if defined(__CUDA_ARCH__)
+    return __shfl_xor_sync(0xffffffffu, x, lanes);
+#else
+    return x;
+#endif
+"""
 _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-zeros -ffp-contract=fast"
 
 
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
-             fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False
-             ) -> types.SimpleNamespace:
+             fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
+             shuffle: bool = True) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -266,6 +276,78 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         if wp.static(strided):
             return at[0] + t * at[1]
         return at[0] + t
+
+    # dB/dC of one step, summed over a warp's 32 channels (one (batch, group), same step) before the atomics.
+    # Shuffles (power-of-two N <= 16): the 2N values of a lane are halved log2(2N) times, each lane keeping
+    # one half and adding its partner's (xor lane) other half, so lane l ends with value l mod 2N summed over
+    # its 2N-lane group; log2(32 / 2N) more shuffles add the groups. 31 shuffles at N = 16, no shared memory
+    # and no block syncs (a tile sum walks the N outputs one 5-shuffle reduction at a time between syncs).
+    shuffled = tiled and shuffle and n <= 16 and n & (n - 1) == 0
+    pair = wp.types.vector(length=2 * n, dtype=scalar)
+
+    @wp.func_native(_SHFL_XOR)
+    def shfl_xor(x: scalar, lanes: int) -> scalar: ...
+
+    def halving(width: int) -> Any:
+        vin = wp.types.vector(length=2 * width, dtype=scalar)
+        vout = wp.types.vector(length=width, dtype=scalar)
+
+        def halve(v: vin, lane: int) -> vout:
+            upper = (lane & width) != 0
+            r = vout()
+            for i in range(width):
+                r[i] = wp.where(upper, v[i + width], v[i]) + shfl_xor(wp.where(upper, v[i], v[i + width]), width)
+            return r
+
+        halve.__name__ = halve.__qualname__ = f"halve{width}"  # one function per width, not overloads of one
+        return wp.func(halve)
+
+    halve16, halve8, halve4, halve2, halve1 = (halving(w) for w in (16, 8, 4, 2, 1))
+
+    @wp.func(inline=True)
+    def lane_fold(x: scalar) -> scalar:
+        """Sum over the 32 / 2N lane groups of a partial held by every group."""
+        for k in range(5):
+            if (1 << k) >= 2 * n:
+                x += shfl_xor(x, 1 << k)
+        return x
+
+    @wp.func(inline=True)
+    def lane_sum(v: pair, lane: int) -> scalar:
+        """-> value ``lane % 2N`` of ``v`` summed over the warp's lanes."""
+        if wp.static(n == 16):
+            return halve1(halve2(halve4(halve8(halve16(v, lane), lane), lane), lane), lane)[0]
+        if wp.static(n == 8):
+            return lane_fold(halve1(halve2(halve4(halve8(v, lane), lane), lane), lane)[0])
+        if wp.static(n == 4):
+            return lane_fold(halve1(halve2(halve4(v, lane), lane), lane)[0])
+        if wp.static(n == 2):
+            return lane_fold(halve1(halve2(v, lane), lane)[0])
+        if wp.static(n == 1):  # (static branches: Warp compiles statements after a return)
+            return lane_fold(halve1(v, lane)[0])
+        return zero
+
+    @wp.func(inline=True)
+    def add_dC_dB(dCt: wp.array(dtype=vec), dBt: wp.array(dtype=vec), dC_flat: wp.array(dtype=scalar),
+                  dB_flat: wp.array(dtype=scalar), step: int, dc: vec, dbv: vec, tid: int):
+        """dC[step] += dc, dB[step] += dbv (rows of N): summed over the block's channels first when tiled."""
+        if wp.static(shuffled):
+            lane = tid & 31
+            v = pair()
+            for i in range(n):
+                v[i] = dc[i]
+                v[n + i] = dbv[i]
+            total = lane_sum(v, lane)
+            if lane < n:
+                wp.atomic_add(dC_flat, step * n + lane, total)
+            elif lane < 2 * n:
+                wp.atomic_add(dB_flat, step * n + lane - n, total)
+        elif wp.static(tiled):
+            wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dc), axis=1), offset=step * n)
+            wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dbv), axis=1), offset=step * n)
+        else:
+            wp.atomic_add(dCt, step, dc)
+            wp.atomic_add(dBt, step, dbv)
 
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
@@ -498,13 +580,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         dy = dy * gates[j]
                     g = carry + dy * ct
                     dtu = dt * ut
-                    if wp.static(tiled):
-                        # sum over the block's channels first: one atomic per state per block
-                        wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dy * h), axis=1), offset=(bc + t) * n)
-                        wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g), axis=1), offset=(bc + t) * n)
-                    else:
-                        wp.atomic_add(dCt, bc + t, dy * h)
-                        wp.atomic_add(dBt, bc + t, dtu * g)
+                    add_dC_dB(dCt, dBt, dC_flat, dB_flat, bc + t, dy * h, dtu * g, wp.tid())
                     gb = wp.dot(g, bt)
                     # exp(dt A) * h_{t-1} = h_t - dt u B_t: the decay term without h_{t-1}
                     ga = wp.cw_mul(g, h - dtu * bt)
@@ -603,12 +679,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                             dy = dy * silu1(zt)
                         g = carry + dy * ct
                         dtu = dt * ut
-                        if wp.static(tiled):
-                            wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dy * h), axis=1), offset=(bc + t) * n)
-                            wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dtu * g), axis=1), offset=(bc + t) * n)
-                        else:
-                            wp.atomic_add(dCt, bc + t, dy * h)
-                            wp.atomic_add(dBt, bc + t, dtu * g)
+                        add_dC_dB(dCt, dBt, dC_flat, dB_flat, bc + t, dy * h, dtu * g, wp.tid())
                         gb = wp.dot(g, bt)
                         ga = wp.cw_mul(g, h - dtu * bt)
                         dA_acc = dA_acc + dt * ga
@@ -826,7 +897,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     tiled = cuda and plan.block_reduce and (dim // groups) % BLOCK == 0
     ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
-                  plan.parallel and plan.by_state)
+                  plan.parallel and plan.by_state, plan.shuffle)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
