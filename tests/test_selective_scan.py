@@ -135,26 +135,50 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
 def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, case):
     """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 32x2 is the CUDA default), run
     on the CPU."""
+    from unilion.kernels.selective_scan import warp
+
+    check_plan_against_reference(warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state), case,
+                                 torch.device("cpu"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA-only schedule options need a GPU")
+@pytest.mark.parametrize("options", [dict(), dict(split=2), dict(split=2, keep_starts=True), dict(shuffle=False),
+                                     dict(keep_starts=True), dict(chunk=8, sub=1, by_state=True)], ids=str)
+@pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
+                                  Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
+def test_warp_cuda_schedule_options_match_reference(options, case):
+    """The chunk-parallel schedule's CUDA-only options (dB/dC warp shuffles or tile sums, two threads per
+    (chunk, channel), kept sub-chunk starts, state by state) against the CPU reference."""
+    from unilion.kernels.selective_scan import warp
+
+    options = {"chunk": 32, "sub": 2, **options}
+    check_plan_against_reference(warp.Plan(True, options.pop("chunk"), options.pop("sub"), **options), case,
+                                 torch.device("cuda"))
+
+
+def check_plan_against_reference(plan, case: Case, device: torch.device) -> None:
+    """Forward and backward of the Warp scan under ``plan`` on ``device`` equal the float64 CPU reference."""
     from unilion.kernels.selective_scan import reference, warp
 
     x = make_inputs(case, dtype=torch.float64, seed=5)
     B, C = (x[k] if case.groups else x[k].unsqueeze(1) for k in ("B", "C"))
     args = (x["u"], x["delta"], x["A"], B.contiguous(), C.contiguous(), x["D"], x["z"], x["delta_bias"],
             case.softplus)
-    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state)
-    out, last, saved = warp.forward(*args, True, plan)
+    on_device = tuple(t.to(device) if isinstance(t, torch.Tensor) else t for t in args)
+    out, last, saved = warp.forward(*on_device, True, plan)
     ref_out, ref_last, ref_saved = reference.forward(*args, True)
-    assert saved.shape == (case.batch, case.dim, math.ceil(case.length / chunk), case.n)
-    assert rel_err(out, ref_out) < 1e-12 and rel_err(last, ref_last) < 1e-12
+    assert saved.shape == (case.batch, case.dim, math.ceil(case.length / plan.chunk), case.n)
+    assert rel_err(out.cpu(), ref_out) < 1e-12 and rel_err(last.cpu(), ref_last) < 1e-12
     g = torch.Generator().manual_seed(9)
     grad_out = torch.randn(out.shape, generator=g, dtype=torch.float64)
     grad_last = torch.randn(last.shape, generator=g, dtype=torch.float64) if case.last else None
-    got = warp.backward(grad_out, grad_last, *args, saved, plan)
+    got = warp.backward(grad_out.to(device), None if grad_last is None else grad_last.to(device), *on_device, saved,
+                        plan)
     ref = reference.backward(grad_out, grad_last, *args, ref_saved)
     for name, a, b in zip(("du", "ddelta", "dA", "dB", "dC", "dD", "dz", "ddelta_bias"), got, ref):
         assert (a is None) == (b is None), name
         if a is not None:
-            assert rel_err(a, b) < 1e-11, name
+            assert rel_err(a.cpu(), b) < 1e-11, name
 
 
 def time_major(x: torch.Tensor, gap: int = 0) -> torch.Tensor:

@@ -68,10 +68,14 @@ class Plan:
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
     shuffle: bool = True  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
     #                       than tile sums
+    split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1 or 2;
+    #                 2 where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
             raise ValueError(f"plan: chunk ({self.chunk}) must be a positive multiple of sub ({self.sub})")
+        if self.split not in (1, 2):
+            raise ValueError(f"plan: split must be 1 or 2, got {self.split}")
 
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
@@ -96,19 +100,25 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = True) -> types.SimpleNamespace:
+             shuffle: bool = True, split: int = 1) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
     math (CUDA), whether the schedule is chunk-parallel (whose kernels read per-step arrays of any strides),
-    and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``)."""
+    and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
+    threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
+    block reduction)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
+    pn = n // split  # states per thread of chunk_backward
+    pvec = vec if split == 1 else wp.types.vector(length=pn, dtype=scalar)
     CHUNK = chunk  # noqa: N806 (a compile-time constant of the kernels below)
     nsub = CHUNK // sub
     sub_states = wp.types.matrix(shape=(nsub, n), dtype=scalar)
+    psub_states = sub_states if split == 1 else wp.types.matrix(shape=(nsub, pn), dtype=scalar)
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
+    psub_rows = sub_rows if split == 1 else wp.types.matrix(shape=(sub, pn), dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
     # by_state unrolls a chunk's steps (its per-step rows then live in registers)
@@ -169,12 +179,18 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     def sigmoid1(x: scalar) -> scalar:
         return one / (one + exp1(-x))
 
-    @wp.func(inline=True)
-    def vexp(x: vec) -> vec:
-        r = vec()
-        for i in range(n):
-            r[i] = exp1(x[i])
-        return r
+    def vector_exp(vt: Any, length: int) -> Any:
+        def vexp(x: vt) -> vt:
+            r = vt()
+            for i in range(length):
+                r[i] = exp1(x[i])
+            return r
+
+        vexp.__name__ = vexp.__qualname__ = f"vexp{length}"
+        return wp.func(vexp, inline=True)
+
+    vexp = vector_exp(vec, n)
+    pvexp = vexp if split == 1 else vector_exp(pvec, pn)
 
     @wp.func(inline=True)
     def channel(c: int, batch: int, dim: int, batch_major: int) -> wp.vec2i:
@@ -235,10 +251,11 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
 
     @wp.func(inline=True)
     def step_state(delta: wp.array(dtype=scalar), pdelta: wp.vec2i, u: wp.array(dtype=scalar), pu: wp.vec2i,
-                   Bt: wp.array(dtype=vec), bc: int, a: vec, db: scalar, use_softplus: int, t: int, h: vec) -> vec:
-        """h_t from h_(t-1)."""
+                   Bt: wp.array(dtype=pvec), bc: int, a: pvec, db: scalar, use_softplus: int, t: int, h: pvec
+                   ) -> pvec:
+        """h_t from h_(t-1) (``chunk_backward``'s share of the states; ``bc``: the row of step 0 in Bt)."""
         dt = step_dt(delta, pdelta, t, db, use_softplus)
-        return wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
+        return wp.cw_mul(pvexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t * split]
 
     @wp.func(inline=True)
     def work_item(tid: int, batch: int, dim: int, length: int, batch_major: int, parallel: int) -> wp.vec4i:
@@ -282,27 +299,29 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     # one half and adding its partner's (xor lane) other half, so lane l ends with value l mod 2N summed over
     # its 2N-lane group; log2(32 / 2N) more shuffles add the groups. 31 shuffles at N = 16, no shared memory
     # and no block syncs (a tile sum walks the N outputs one 5-shuffle reduction at a time between syncs).
+    # With ``split`` lanes per channel (adjacent lanes, each N / split states) the halvings skip the lowest
+    # lane bits, which tell the lane's share of the states.
     shuffled = tiled and shuffle and n <= 16 and n & (n - 1) == 0
-    pair = wp.types.vector(length=2 * n, dtype=scalar)
+    if split != 1 and not (shuffled and split == 2 and n >= 2):
+        raise ValueError(f"split {split}: needs 2 and the shuffled block reduction (CUDA, power-of-two N <= 16)")
 
     @wp.func_native(_SHFL_XOR)
     def shfl_xor(x: scalar, lanes: int) -> scalar: ...
 
-    def halving(width: int) -> Any:
+    def halving(width: int, parts: int) -> Any:
         vin = wp.types.vector(length=2 * width, dtype=scalar)
         vout = wp.types.vector(length=width, dtype=scalar)
+        bit = width * parts
 
         def halve(v: vin, lane: int) -> vout:
-            upper = (lane & width) != 0
+            upper = (lane & bit) != 0
             r = vout()
             for i in range(width):
-                r[i] = wp.where(upper, v[i + width], v[i]) + shfl_xor(wp.where(upper, v[i], v[i + width]), width)
+                r[i] = wp.where(upper, v[i + width], v[i]) + shfl_xor(wp.where(upper, v[i], v[i + width]), bit)
             return r
 
-        halve.__name__ = halve.__qualname__ = f"halve{width}"  # one function per width, not overloads of one
+        halve.__name__ = halve.__qualname__ = f"halve{width}_{parts}"  # one function each, not overloads
         return wp.func(halve)
-
-    halve16, halve8, halve4, halve2, halve1 = (halving(w) for w in (16, 8, 4, 2, 1))
 
     @wp.func(inline=True)
     def lane_fold(x: scalar) -> scalar:
@@ -312,42 +331,63 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 x += shfl_xor(x, 1 << k)
         return x
 
-    @wp.func(inline=True)
-    def lane_sum(v: pair, lane: int) -> scalar:
-        """-> value ``lane % 2N`` of ``v`` summed over the warp's lanes."""
-        if wp.static(n == 16):
-            return halve1(halve2(halve4(halve8(halve16(v, lane), lane), lane), lane), lane)[0]
-        if wp.static(n == 8):
-            return lane_fold(halve1(halve2(halve4(halve8(v, lane), lane), lane), lane)[0])
-        if wp.static(n == 4):
-            return lane_fold(halve1(halve2(halve4(v, lane), lane), lane)[0])
-        if wp.static(n == 2):
-            return lane_fold(halve1(halve2(v, lane), lane)[0])
-        if wp.static(n == 1):  # (static branches: Warp compiles statements after a return)
-            return lane_fold(halve1(v, lane)[0])
-        return zero
+    def block_adder(vt: Any, length: int, parts: int) -> Any:
+        """add(dCt, dBt, dC_flat, dB_flat, step, dc, db, tid): dC[step] += dc, dB[step] += db for a thread's
+        ``length`` = N / parts states (share tid % parts), summed over the block's channels first when tiled."""
+        pair = wp.types.vector(length=2 * length, dtype=scalar)
+        h16, h8, h4, h2, h1 = (halving(w, parts) for w in (16, 8, 4, 2, 1))
+
+        def lane_sum(v: pair, lane: int) -> scalar:
+            # -> value (lane / parts) % 2 length of v, summed over the lanes of the same share
+            if wp.static(length == 16):
+                return h1(h2(h4(h8(h16(v, lane), lane), lane), lane), lane)[0]
+            if wp.static(length == 8):
+                return lane_fold(h1(h2(h4(h8(v, lane), lane), lane), lane)[0])
+            if wp.static(length == 4):
+                return lane_fold(h1(h2(h4(v, lane), lane), lane)[0])
+            if wp.static(length == 2):
+                return lane_fold(h1(h2(v, lane), lane)[0])
+            if wp.static(length == 1):  # (static branches: Warp compiles statements after a return)
+                return lane_fold(h1(v, lane)[0])
+            return zero
+
+        lane_sum.__name__ = lane_sum.__qualname__ = f"lane_sum{length}_{parts}"
+        lane_sum = wp.func(lane_sum, inline=True)
+
+        def add(dCt: wp.array(dtype=vt), dBt: wp.array(dtype=vt), dC_flat: wp.array(dtype=scalar),
+                dB_flat: wp.array(dtype=scalar), step: int, dc: vt, dbv: vt, tid: int):
+            if wp.static(shuffled):
+                lane = tid & 31
+                v = pair()
+                for i in range(length):
+                    v[i] = dc[i]
+                    v[length + i] = dbv[i]
+                total = lane_sum(v, lane)
+                slot = lane // parts
+                state = step * n + (lane % parts) * length + slot % length
+                if slot < length:
+                    wp.atomic_add(dC_flat, state, total)
+                elif slot < 2 * length:
+                    wp.atomic_add(dB_flat, state, total)
+            elif wp.static(tiled):
+                wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dc), axis=1), offset=step * n)
+                wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dbv), axis=1), offset=step * n)
+            else:
+                wp.atomic_add(dCt, step, dc)
+                wp.atomic_add(dBt, step, dbv)
+
+        add.__name__ = add.__qualname__ = f"add_dC_dB{length}_{parts}"
+        return wp.func(add, inline=True)
+
+    add_dC_dB = block_adder(vec, n, 1)
+    add_dC_dB_share = add_dC_dB if split == 1 else block_adder(pvec, pn, split)
 
     @wp.func(inline=True)
-    def add_dC_dB(dCt: wp.array(dtype=vec), dBt: wp.array(dtype=vec), dC_flat: wp.array(dtype=scalar),
-                  dB_flat: wp.array(dtype=scalar), step: int, dc: vec, dbv: vec, tid: int):
-        """dC[step] += dc, dB[step] += dbv (rows of N): summed over the block's channels first when tiled."""
-        if wp.static(shuffled):
-            lane = tid & 31
-            v = pair()
-            for i in range(n):
-                v[i] = dc[i]
-                v[n + i] = dbv[i]
-            total = lane_sum(v, lane)
-            if lane < n:
-                wp.atomic_add(dC_flat, step * n + lane, total)
-            elif lane < 2 * n:
-                wp.atomic_add(dB_flat, step * n + lane - n, total)
-        elif wp.static(tiled):
-            wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dc), axis=1), offset=step * n)
-            wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dbv), axis=1), offset=step * n)
-        else:
-            wp.atomic_add(dCt, step, dc)
-            wp.atomic_add(dBt, step, dbv)
+    def share_sum(x: scalar) -> scalar:
+        """x summed over the ``split`` lanes of a channel (each holding its share of the N states)."""
+        if wp.static(split == 2):
+            return x + shfl_xor(x, 1)
+        return x
 
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
@@ -598,20 +638,24 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     @wp.kernel(module="unique", module_options=options)
     def chunk_backward(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
                        use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
-                       A: wp.array(dtype=vec), Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec),
+                       A: wp.array(dtype=pvec), Bt: wp.array(dtype=pvec), Ct: wp.array(dtype=pvec),
                        D: wp.array(dtype=scalar), z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
-                       states: wp.array(dtype=vec), dout: wp.array(dtype=scalar), carries: wp.array(dtype=vec),
+                       states: wp.array(dtype=pvec), dout: wp.array(dtype=scalar), carries: wp.array(dtype=pvec),
                        du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
-                       dBt: wp.array(dtype=vec), dCt: wp.array(dtype=vec), dB_flat: wp.array(dtype=scalar),
-                       dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=vec),
+                       dBt: wp.array(dtype=pvec), dCt: wp.array(dtype=pvec), dB_flat: wp.array(dtype=scalar),
+                       dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=pvec),
                        dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar),
                        strides: wp.array(dtype=wp.vec3i)):
         """Parallel backward, pass 3: each (chunk, channel) walks its chunk in reverse from the carry entering
         it (``carries``, from ``carry_states``), one sub-chunk of ``sub`` steps at a time: the sub-chunk's start
         state is recomputed from the chunk's saved start, its ``sub`` states are kept in registers (the
         sub-chunk loops are unrolled, so the state rows have constant indices), the decays and pointwise
-        factors are recomputed per step. No thread-local arrays, so nothing goes to local memory on CUDA."""
-        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        factors are recomputed per step. No thread-local arrays, so nothing goes to local memory on CUDA.
+        With ``split`` 2, two adjacent threads share a (chunk, channel), each with half of the states (N-rows
+        of A, B, C, states, carries and dA seen as two half rows): the sums over the states are completed
+        with one shuffle, and the first of the two writes the per-step gradients."""
+        share = wp.tid() % split
+        item = work_item(wp.tid() // split, batch, dim, length, batch_major, 1)
         pu = place(strides[U], item)
         pdelta = place(strides[DELTA], item)
         pz = place(strides[Z], item)
@@ -621,24 +665,24 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         pdz = place(strides[DZ], item)
         rows = offsets(item, dim, length, group_size, groups)
         row = rows[0]
-        bc = rows[1]
-        a = A[item[1]]
+        bc = rows[1] * split + share  # the thread's share of step 0's row in Bt / Ct
+        a = A[item[1] * split + share]
         dd = D[item[1]]
         db = bias[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
         at = row * nchunks + item[2]
-        carry = carries[at]
-        dA_acc = vec()
+        carry = carries[at * split + share]
+        dA_acc = pvec()
         dD_acc = zero
         dbias_acc = zero
-        hs = sub_rows()
+        hs = psub_rows()
         span = chunk_span(item, length)
         t0 = span[0]
         t1 = span[1]
         subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
-        starts = sub_states()
+        starts = psub_states()
         if wp.static(keep_starts):
-            h = states[at]
+            h = states[at * split + share]
             for s in range(subs):
                 starts[s] = h
                 for i in range(sub):
@@ -647,11 +691,11 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         for sr in range(subs):
             s0 = t0 + (subs - 1 - sr) * sub
             if s0 < t1:
-                h = vec()
+                h = pvec()
                 if wp.static(keep_starts):
                     h = starts[subs - 1 - sr]
                 else:
-                    h = states[at]  # reloaded per sub-chunk (L1) rather than held in 16 registers
+                    h = states[at * split + share]  # reloaded per sub-chunk (L1) rather than held in 16 registers
                     for t in range(t0, s0):
                         h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
                 for i in range(sub):
@@ -670,28 +714,34 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                             dt = softplus1(x)
                             dsp = sigmoid1(x)
                         ut = u[ix(pu, t)]
-                        bt = Bt[bc + t]
-                        ct = Ct[bc + t]
+                        bt = Bt[bc + t * split]
+                        ct = Ct[bc + t * split]
                         dy = dout[ix(pdout, t)]
                         if wp.static(gated):
                             zt = z[ix(pz, t)]
-                            dz[ix(pdz, t)] = dy * (wp.dot(ct, h) + dd * ut) * dsilu1(zt)
+                            yt = share_sum(wp.dot(ct, h)) + dd * ut
+                            if share == 0:
+                                dz[ix(pdz, t)] = dy * yt * dsilu1(zt)
                             dy = dy * silu1(zt)
                         g = carry + dy * ct
                         dtu = dt * ut
-                        add_dC_dB(dCt, dBt, dC_flat, dB_flat, bc + t, dy * h, dtu * g, wp.tid())
+                        add_dC_dB_share(dCt, dBt, dC_flat, dB_flat, (bc - share) // split + t, dy * h, dtu * g,
+                                        wp.tid())
                         gb = wp.dot(g, bt)
                         ga = wp.cw_mul(g, h - dtu * bt)
                         dA_acc = dA_acc + dt * ga
-                        ddx = (ut * gb + wp.dot(ga, a)) * dsp
-                        ddelta[ix(pddelta, t)] = ddx
+                        ddx = share_sum(ut * gb + wp.dot(ga, a)) * dsp
+                        gb = share_sum(gb)
+                        if share == 0:
+                            ddelta[ix(pddelta, t)] = ddx
+                            du[ix(pdu, t)] = dy * dd + dt * gb
                         dbias_acc += ddx
-                        du[ix(pdu, t)] = dy * dd + dt * gb
                         dD_acc += dy * ut
-                        carry = wp.cw_mul(vexp(dt * a), g)
-        dA_rows[at] = dA_acc
-        dD_rows[at] = dD_acc
-        dbias_rows[at] = dbias_acc
+                        carry = wp.cw_mul(pvexp(dt * a), g)
+        dA_rows[at * split + share] = dA_acc
+        if share == 0:
+            dD_rows[at] = dD_acc
+            dbias_rows[at] = dbias_acc
 
     @wp.kernel(module="unique", module_options=options)
     def chunk_backward_states(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
@@ -801,7 +851,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, chunk_backward=chunk_backward,
                                  chunk_backward_states=chunk_backward_states,
                                  chunk_ends=chunk_ends,
-                                 carry_states=carry_states, chunk_carries=chunk_carries, vec=vec,
+                                 carry_states=carry_states, chunk_carries=chunk_carries, vec=vec, pvec=pvec, split=split,
                                  block_dim=BLOCK if tiled else 0)
 
 
@@ -894,10 +944,13 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
+    n = A.shape[1]
     tiled = cuda and plan.block_reduce and (dim // groups) % BLOCK == 0
-    ks = _kernels(A.shape[1], str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
+    shuffled = tiled and plan.shuffle and n <= 16 and n & (n - 1) == 0
+    split = plan.split if plan.parallel and shuffled and n >= plan.split else 1
+    ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
-                  plan.parallel and plan.by_state, plan.shuffle)
+                  plan.parallel and plan.by_state, plan.shuffle, split)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
@@ -1001,9 +1054,17 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                                  _flat(dCt), _flat(dA_rows), _flat(dD_rows), _flat(dbias_rows), strides],
                                 like=u, block_dim=ks.block_dim or None)
         else:
-            warp_runtime.launch(ks.chunk_backward, channels * nchunks,
-                                [*sizes, *arrays, _rows(saved, ks.vec), _span(grad_out), _rows(carries, ks.vec),
-                                 *outputs, strides], like=u, block_dim=ks.block_dim or None)
+            split = ks.split
+
+            def shares(t: torch.Tensor) -> Any:  # N-rows as ``split`` rows of N / split states
+                return _rows(t.reshape(*t.shape[:-1], split, n // split), ks.pvec)
+
+            warp_runtime.launch(ks.chunk_backward, channels * nchunks * split,
+                                [*sizes, arrays[0], arrays[1], shares(A), shares(B.transpose(-1, -2).contiguous()),
+                                 shares(C.transpose(-1, -2).contiguous()), *arrays[5:], shares(saved),
+                                 _span(grad_out), shares(carries), *outputs[:3], shares(dBt), shares(dCt),
+                                 *outputs[5:7], shares(dA_rows), *outputs[8:], strides],
+                                like=u, block_dim=ks.block_dim or None)
     else:
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
         _launch(ks.backward, channels, dim // groups,
