@@ -110,12 +110,14 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     calls: dict[str, dict[str, Callable[[], None]]] = {}
     first = None
     for name in plans:
-        spec = name.rstrip("afsbtp")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk
+        spec = name.rstrip("afsbtpu")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk
         flags = name[len(spec):]  # starts, b backward state by state, t block reduction by tile sums, p two
-        #                           threads per (chunk, channel) in the chunk-parallel backward
+        #                           threads per (chunk, channel) in the chunk-parallel backward, u unrolled
+        #                           step loops in the forward kernels and chunk_carries
         chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
         plan = warp_scan.Plan(spec != "seq", chunk, sub, "f" in flags, "a" not in flags, "s" in flags, "b" in flags,
-                              "t" not in flags, 2 if "p" in flags else 1)
+                              "t" not in flags, 2 if "p" in flags else 1,
+                              "u" in flags)
         out, _, saved = warp_scan.forward(*args, True, plan)
         grads = warp_scan.backward(grad, None, *args, saved, plan)
         if first is None:
@@ -174,7 +176,8 @@ def main() -> None:
                         help="Warp schedules timed alone (suffixes f: CUDA fast math; a: dB/dC by plain atomics; "
                              "s: backward keeps the sub-chunk starts; b: backward state by state; "
                              "t: dB/dC block reduction by tile sums, not warp shuffles; p: two threads per (chunk, channel) "
-                             "in the backward, each with half of the states)")
+                             "in the backward, each with half of the states; u: unrolled step loops in the forward "
+                             "kernels and chunk_carries)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape
