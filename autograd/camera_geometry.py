@@ -13,19 +13,23 @@ Conventions (BEVDet / BEVFusion):
 - Feature pixel (row i, column j) at stride s sits at image pixel (v, u) = (i * step_v, j * step_u) with
   step = (s * size - 1) / (size - 1): BEVDet's frustum ``linspace(0, W_img - 1, W_feat)``.
 
-Geometry is evaluated in float64. The per-camera matrices are composed here once, so every backend gets the
-same numbers; the layouts of the per-camera parameter rows are documented in
-``unilion.kernels.camera_lift.reference``.
+Geometry is evaluated in float64 on the host: the camera tensors come over in one device-to-host copy, the
+value checks and the per-camera matrices are numpy (a few dozen tiny matrices: on a GPU each torch op would
+be a kernel launch), and the parameter rows go back as one float64 [B*N, 18] tensor, so every backend gets
+the same numbers; the layouts of the rows are documented in ``unilion.kernels.camera_lift.reference``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from unilion.autograd import checks
+from unilion.kernels.camera_lift.reference import PARAMS
 
 MISALIGNMENT_LEVELS: dict[str, tuple[float, float]] = {
     "low": (1.5, 0.15),  # (yaw in degrees, translation in metres), from the paper's robustness study
@@ -58,15 +62,24 @@ def check_depth_bins(value: object) -> tuple[float, float, float]:
     return start, stop, step
 
 
+class Cameras(NamedTuple):
+    """Checked cameras on the host: float64 numpy arrays; augmentation not given is identity."""
+
+    cam2ego: np.ndarray  # (B, N, 4, 4)
+    intrinsics: np.ndarray  # (B, N, 3, 3)
+    img_aug_rot: np.ndarray  # (B, N, 3, 3)
+    img_aug_trans: np.ndarray  # (B, N, 3)
+    bev_aug: np.ndarray  # (B, 4, 4)
+
+
 def check_cameras(cam2ego: object, intrinsics: object, img_aug_rot: object, img_aug_trans: object,
                   device: torch.device, batch: int | None = None, cams: int | None = None,
-                  need_cam2ego_inverse: bool = False
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                  need_cam2ego_inverse: bool = False, bev_aug: torch.Tensor | None = None) -> Cameras:
     """Validate the camera matrices (shapes, dtypes, device, invertibility, affine image augmentation).
 
     ``batch`` / ``cams`` are the counts the other inputs imply (taken from cam2ego when None). None image
-    augmentation means identity. Returns float64 (cam2ego, intrinsics, img_aug_rot, img_aug_trans).
-    One host sync for the value checks.
+    augmentation means identity. ``bev_aug``: a ``check_bev_aug`` result (None: identity), copied along.
+    The given tensors reach the host in one device-to-host copy (the only sync); the value checks run there.
     """
     checks.tensor("cam2ego", cam2ego, ndim=4, dtypes=checks.FLOAT_DTYPES)
     if batch is not None and cam2ego.shape[0] != batch:
@@ -77,99 +90,129 @@ def check_cameras(cam2ego: object, intrinsics: object, img_aug_rot: object, img_
     checks.tensor("cam2ego", cam2ego, shape=(batch, cams, 4, 4))
     checks.tensor("intrinsics", intrinsics, ndim=4, dtypes=checks.FLOAT_DTYPES, shape=(batch, cams, 3, 3))
     named = [("cam2ego", cam2ego), ("intrinsics", intrinsics)]
-    if img_aug_rot is None:
-        img_aug_rot = torch.eye(3, dtype=torch.float64, device=device).expand(batch, cams, 3, 3)
-    else:
+    if img_aug_rot is not None:
         checks.tensor("img_aug_rot", img_aug_rot, ndim=4, dtypes=checks.FLOAT_DTYPES, shape=(batch, cams, 3, 3))
         named.append(("img_aug_rot", img_aug_rot))
-    if img_aug_trans is None:
-        img_aug_trans = torch.zeros((batch, cams, 3), dtype=torch.float64, device=device)
-    else:
+    if img_aug_trans is not None:
         checks.tensor("img_aug_trans", img_aug_trans, ndim=3, dtypes=checks.FLOAT_DTYPES, shape=(batch, cams, 3))
         named.append(("img_aug_trans", img_aug_trans))
-    if named[0][1].device != device:
-        raise ValueError(f"cam2ego: expected device {device}, got {named[0][1].device}")
+    if cam2ego.device != device:
+        raise ValueError(f"cam2ego: expected device {device}, got {cam2ego.device}")
     checks.same_device(named)
-    cam2ego, intrinsics, img_aug_rot, img_aug_trans = (
-        t.detach().double() for t in (cam2ego, intrinsics, img_aug_rot, img_aug_trans))
 
-    def singular(m: torch.Tensor) -> torch.Tensor:
-        # scale-free volume of the rows (1 for orthogonal rows, 0 for dependent ones): elementwise, so it
-        # costs no batched SVD on the GPU; NaN / Inf entries count as singular
-        r0, r1, r2 = m.unbind(-2)
-        volume = (r0 * torch.linalg.cross(r1, r2)).sum(-1).abs() / (r0.norm(dim=-1) * r1.norm(dim=-1) * r2.norm(dim=-1))
-        return ~(volume > _MIN_VOLUME).all()
+    cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug = _to_host(
+        [cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug])
+    if img_aug_rot is None:
+        img_aug_rot = np.broadcast_to(np.eye(3), (batch, cams, 3, 3))
+    if img_aug_trans is None:
+        img_aug_trans = np.zeros((batch, cams, 3))
+    if bev_aug is None:
+        bev_aug = np.broadcast_to(np.eye(4), (batch, 4, 4))
 
-    bottom = torch.tensor((0.0, 0.0, 1.0), dtype=torch.float64, device=device)
-    flags = torch.stack([
-        singular(intrinsics),
-        singular(img_aug_rot),
-        (img_aug_rot[..., 2, :] != bottom).any() | (img_aug_trans[..., 2] != 0).any(),
-        singular(cam2ego[..., :3, :3]) if need_cam2ego_inverse else torch.zeros((), dtype=torch.bool, device=device),
-    ]).tolist()
-    if flags[0]:
+    matrices = [intrinsics, img_aug_rot] + ([cam2ego[..., :3, :3]] if need_cam2ego_inverse else [])
+    singular = _singular(np.stack(matrices)).reshape(len(matrices), -1).any(1)
+    if singular[0]:
         raise ValueError("intrinsics: every camera matrix must be invertible")
-    if flags[1]:
+    if singular[1]:
         raise ValueError("img_aug_rot: every image-augmentation matrix must be invertible")
-    if flags[2]:
+    if (img_aug_rot[..., 2, :] != (0.0, 0.0, 1.0)).any() or (img_aug_trans[..., 2] != 0).any():
         raise ValueError("img_aug_rot: image augmentation must be a 2-D affine map: last row of img_aug_rot "
                          "(0, 0, 1) and img_aug_trans[..., 2] == 0")
-    if flags[3]:
+    if need_cam2ego_inverse and singular[2]:
         raise ValueError("cam2ego: the rotation part of every camera pose must be invertible")
-    return cam2ego, intrinsics, img_aug_rot, img_aug_trans
+    return Cameras(cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug)
 
 
-def check_bev_aug(bev_aug: object, batch: int, device: torch.device) -> torch.Tensor:
-    """(B, 4, 4) float64; None = identity."""
+def check_bev_aug(bev_aug: object, batch: int, device: torch.device) -> torch.Tensor | None:
+    """bev_aug (B, 4, 4) float on ``device``, or None (identity); for ``check_cameras`` to copy to the host."""
     if bev_aug is None:
-        return torch.eye(4, dtype=torch.float64, device=device).expand(batch, 4, 4)
+        return None
     checks.tensor("bev_aug", bev_aug, ndim=3, dtypes=checks.FLOAT_DTYPES, shape=(batch, 4, 4))
     if bev_aug.device != device:
         raise ValueError(f"bev_aug: expected device {device}, got {bev_aug.device}")
-    return bev_aug.detach().double()
+    return bev_aug
 
 
-def inverse_3x3(m: torch.Tensor) -> torch.Tensor:
-    """Inverse of (..., 3, 3) invertible matrices by cofactors (torch.linalg.inv costs milliseconds on the CPU
-    for a handful of small matrices): the columns of the inverse are cross products of the rows over the
-    determinant."""
-    r0, r1, r2 = m.unbind(-2)
-    cofactors = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)],
-                            dim=-1)
-    det = (r0 * cofactors[..., :, 0]).sum(-1)
-    return cofactors / det[..., None, None]
+def _to_host(tensors: Sequence[torch.Tensor | None]) -> list[np.ndarray | None]:
+    """float64 numpy copies of small float tensors of one device (None stays None), in one device-to-host
+    copy."""
+    given = [t for t in tensors if t is not None]
+    with torch.no_grad():
+        flat = torch.cat([t.reshape(-1) for t in given]).to("cpu", torch.float64).numpy()
+    out, start = [], 0
+    for t in tensors:
+        if t is not None:
+            out.append(flat[start:start + t.numel()].reshape(t.shape))
+            start += t.numel()
+        else:
+            out.append(None)
+    return out
 
 
-def _image_affine(img_aug_rot: torch.Tensor, img_aug_trans: torch.Tensor) -> torch.Tensor:
-    """The image augmentation as one homogeneous 3x3 matrix (translation folded into the last column)."""
-    affine = img_aug_rot.clone()
+_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])  # index i + 1, i + 2 (mod 3)
+
+
+def _adjugate(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(adjugate (..., 3, 3), determinant (...)) of (..., 3, 3) float64 matrices by cofactors.
+
+    Row i of the cofactor matrix is the cross product of rows i + 1 and i + 2, written out (np.cross costs
+    tens of microseconds a call); the determinant is row 0 dotted with its cofactor row.
+    """
+    a, b = m[..., _NEXT, :], m[..., _AFTER, :]
+    cofactors = a[..., _NEXT] * b[..., _AFTER] - a[..., _AFTER] * b[..., _NEXT]
+    return np.swapaxes(cofactors, -1, -2), (m[..., 0, :] * cofactors[..., 0, :]).sum(-1)
+
+
+@np.errstate(all="ignore")
+def _singular(m: np.ndarray) -> np.ndarray:
+    """bool (...): whether each (..., 3, 3) matrix is singular, by the scale-free volume of its rows
+    |det| / (product of the row norms) (1 for orthogonal rows, 0 for dependent ones): at most _MIN_VOLUME,
+    or NaN (NaN / Inf entries)."""
+    volume = np.abs(_adjugate(m)[1]) / np.linalg.norm(m, axis=-1).prod(-1)
+    return ~(volume > _MIN_VOLUME)
+
+
+def inverse_3x3(m: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 3, 3) invertible float64 matrices: adjugate over determinant."""
+    adjugate, det = _adjugate(m)
+    return adjugate / det[..., None, None]
+
+
+def _image_affine(img_aug_rot: np.ndarray, img_aug_trans: np.ndarray) -> np.ndarray:
+    """The image augmentation as one homogeneous (..., 3, 3) matrix (translation folded into the last column)."""
+    affine = img_aug_rot.copy()
     affine[..., :, 2] += img_aug_trans
     return affine
 
 
-def lift_params(cam2ego: torch.Tensor, intrinsics: torch.Tensor, img_aug_rot: torch.Tensor,
-                img_aug_trans: torch.Tensor, bev_aug: torch.Tensor) -> torch.Tensor:
-    """float64 [B*N, 18] rows (M (3x3), o (3), inverse image affine (2x3)), for checked float64 inputs.
+def _upload(blocks: Sequence[np.ndarray], device: torch.device) -> torch.Tensor:
+    """float64 (B, N, ...) blocks, each flattened row-major per camera and laid side by side: the float64
+    [B*N, PARAMS] parameter rows, copied to ``device``."""
+    params = np.concatenate([b.reshape(*b.shape[:2], -1) for b in blocks], axis=-1).reshape(-1, PARAMS)
+    return torch.from_numpy(params).to(device, non_blocking=True)
+
+
+def lift_params(cameras: Cameras, device: torch.device) -> torch.Tensor:
+    """float64 [B*N, 18] rows (M (3x3), o (3), inverse image affine (2x3)) on ``device``.
 
     A feature pixel at image pixel (u, v) and depth d lifts to o + d * M @ (A @ (u, v, 1), 1).
     """
-    batch, cams = cam2ego.shape[:2]
-    bev_rot = bev_aug[:, None, :3, :3]
-    m = bev_rot @ cam2ego[..., :3, :3] @ inverse_3x3(intrinsics)
-    o = (bev_rot @ cam2ego[..., :3, 3:]).squeeze(-1) + bev_aug[:, None, :3, 3]
-    inverse_aug = inverse_3x3(_image_affine(img_aug_rot, img_aug_trans))[..., :2, :]
-    return torch.cat([m.reshape(batch, cams, 9), o, inverse_aug.reshape(batch, cams, 6)], dim=-1).reshape(-1, 18)
+    bev_rot = cameras.bev_aug[:, None, :3, :3]
+    inverse_k, inverse_aug = inverse_3x3(np.stack([cameras.intrinsics,
+                                                   _image_affine(cameras.img_aug_rot, cameras.img_aug_trans)]))
+    m = bev_rot @ cameras.cam2ego[..., :3, :3] @ inverse_k
+    o = (bev_rot @ cameras.cam2ego[..., :3, 3:])[..., 0] + cameras.bev_aug[:, None, :3, 3]
+    return _upload([m, o, inverse_aug[..., :2, :]], device)
 
 
-def projection_params(cam2ego: torch.Tensor, intrinsics: torch.Tensor, img_aug_rot: torch.Tensor,
-                      img_aug_trans: torch.Tensor) -> torch.Tensor:
-    """float64 [B*N, 18] rows (P = K @ ego2cam[:3] (3x4), image affine (2x3)), for checked float64 inputs."""
-    batch, cams = cam2ego.shape[:2]
-    rotation_inv = inverse_3x3(cam2ego[..., :3, :3])
-    ego2cam = torch.cat([rotation_inv, -(rotation_inv @ cam2ego[..., :3, 3:])], dim=-1)
-    p = intrinsics @ ego2cam
-    aug = _image_affine(img_aug_rot, img_aug_trans)[..., :2, :]
-    return torch.cat([p.reshape(batch, cams, 12), aug.reshape(batch, cams, 6)], dim=-1).reshape(-1, 18)
+def projection_params(cameras: Cameras, device: torch.device) -> torch.Tensor:
+    """float64 [B*N, 18] rows (P = K @ ego2cam[:3] (3x4), image affine (2x3)) on ``device``; the cameras
+    checked with ``need_cam2ego_inverse``."""
+    rotation_inv = inverse_3x3(cameras.cam2ego[..., :3, :3])
+    ego2cam = np.concatenate([rotation_inv, -(rotation_inv @ cameras.cam2ego[..., :3, 3:])], axis=-1)
+    p = cameras.intrinsics @ ego2cam
+    aug = _image_affine(cameras.img_aug_rot, cameras.img_aug_trans)[..., :2, :]
+    return _upload([p, aug], device)
 
 
 def perturb_extrinsics(cam2ego: torch.Tensor, level: str | Sequence[float],

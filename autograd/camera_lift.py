@@ -99,12 +99,12 @@ def camera_lift(depth_probs: torch.Tensor, features: torch.Tensor, cam2ego: torc
     if not isinstance(weight_by_prob, bool):
         raise TypeError(f"weight_by_prob: expected a bool, got {type(weight_by_prob).__name__}")
     device = depth_probs.device
-    cam2ego, intrinsics, img_aug_rot, img_aug_trans = geometry.check_cameras(
-        cam2ego, intrinsics, img_aug_rot, img_aug_trans, device, batch, cams)
     bev_aug = geometry.check_bev_aug(bev_aug, batch, device)
+    cameras = geometry.check_cameras(cam2ego, intrinsics, img_aug_rot, img_aug_trans, device, batch, cams,
+                                     bev_aug=bev_aug)
     name = current_backend(backend)
 
-    params = geometry.lift_params(cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug).contiguous()
+    params = geometry.lift_params(cameras, device)
     grid = LiftGrid(geometry.pixel_steps(height, width, feature_stride), depth_bins[0], depth_bins[2], k,
                     point_range[:3], voxel_size, shape, weight_by_prob)
     compute = torch.float64 if torch.float64 in (depth_probs.dtype, features.dtype) else torch.float32
@@ -129,13 +129,13 @@ def project_points_to_cameras(points: torch.Tensor, batch_idx: torch.Tensor, cam
     checks.tensor("batch_idx", batch_idx, ndim=1, dtypes=checks.INDEX_DTYPES, shape=(points.shape[0],))
     checks.same_device([("points", points), ("batch_idx", batch_idx)])
     image_size = checks.int_tuple("image_size", image_size, 2)
-    cam2ego, intrinsics, img_aug_rot, img_aug_trans = geometry.check_cameras(
-        cam2ego, intrinsics, img_aug_rot, img_aug_trans, points.device, need_cam2ego_inverse=True)
-    batch, cams = cam2ego.shape[:2]
+    cameras = geometry.check_cameras(cam2ego, intrinsics, img_aug_rot, img_aug_trans, points.device,
+                                     need_cam2ego_inverse=True)
+    batch, cams = cameras.cam2ego.shape[:2]
     if points.shape[0]:
         low, high = torch.stack(torch.aminmax(batch_idx)).tolist()
         if low < 0 or high >= batch:
             raise ValueError(f"batch_idx: entries must lie in [0, {batch}) (the batch size of cam2ego)")
-    params = geometry.projection_params(cam2ego, intrinsics, img_aug_rot, img_aug_trans).contiguous()
+    params = geometry.projection_params(cameras, points.device)
     return kernel(_OP, "project_depth", current_backend(backend))(
         points.detach().contiguous(), batch_idx.long().contiguous(), params, batch, cams, image_size)
