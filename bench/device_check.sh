@@ -2,7 +2,7 @@
 # On the GPU machine (see ../shared/device/README.md), after Warp and Taichi are in /tmp/site:
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
-# STEPS (space-separated: tests ops scan mixer subm lift backbone backbone_ref) picks a subset; SCAN_BACKENDS the scan's backends
+# STEPS (space-separated: tests ops scan mixer subm lift profile backbone backbone_ref) picks a subset; SCAN_BACKENDS the scan's backends
 # (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
 # SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times; SCAN_ARGS more bench arguments
 # (e.g. --kernel-times).
@@ -34,6 +34,7 @@ for name in $steps; do  # in the order given
     subm) step subm 240 bash -c "for d in float32 float16; do python3 bench/bench_subm_conv.py --device cuda \
       --no-idle-wait --keep 0.35 --dtype \$d ${SUBM_ARGS:-}; done" ;;
     lift) step lift 120 python3 bench/bench_camera_lift.py --device cuda ${LIFT_ARGS:-} ;;
+    profile) step profile 300 python3 bench/profile_cuda.py ${PROFILE_ARGS:-} ;;
     backbone) step backbone "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
       --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch 1 2 --backend warp ${BACKBONE_ARGS:-} \
       --json "$OUT/backbone_warp.json" --markdown "$OUT/backbone_warp.md" ;;

@@ -1,0 +1,108 @@
+"""Per-kernel CUDA profile of the camera lift and the submanifold conv on the GPU machine (torch.profiler; Warp's
+kernels show under their generated names): where a call's time goes, kernels against host overhead.
+
+    python bench/profile_cuda.py [--ops lift subm] [--steps 5] [--rows 12]
+
+For every case: the wall time of one call (synchronised), the summed GPU kernel time per call, and the kernels
+taking the most GPU time. A wall time far above the kernel time means the call is bound by the host (launches,
+small ops, syncs), not by its kernels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+import bench_camera_lift as lift_bench
+import bench_subm_conv as subm_bench
+from unilion.autograd.camera_lift import camera_lift
+
+
+def report(name: str, fn: Callable[[], object], steps: int, rows: int) -> None:
+    for _ in range(3):
+        fn()
+    torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    torch.cuda.synchronize()
+    wall_ms = (time.perf_counter() - start) * 1e3 / steps
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        for _ in range(steps):
+            fn()
+        torch.cuda.synchronize()
+    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+    kernel_ms = sum(e.self_device_time_total for e in kernels) / 1e3 / steps
+    launches = sum(e.count for e in kernels) / steps
+    print(f"\n== {name}: wall {wall_ms:.3f} ms per call, GPU kernels {kernel_ms:.3f} ms in {launches:.0f} launches",
+          flush=True)
+    for e in sorted(kernels, key=lambda e: -e.self_device_time_total)[:rows]:
+        print(f"  {e.self_device_time_total / 1e3 / steps:8.3f} ms  x{e.count // steps:<4d} {e.key[:110]}")
+
+
+def lift_cases(batch: int) -> dict[str, Callable[[], object]]:
+    height, width = lift_bench.IMAGE[0] // lift_bench.STRIDE, lift_bench.IMAGE[1] // lift_bench.STRIDE
+    bins, channels = 118, 128
+    g = torch.Generator().manual_seed(batch)
+    cams = lift_bench.cameras(batch, "cuda")
+    probs = (torch.randn(batch, 6, bins, height, width, generator=g) * 2.0).softmax(dim=2).cuda()
+    features = torch.randn(batch, 6, channels, height, width, generator=g).cuda()
+    p_leaf, f_leaf = probs.clone().requires_grad_(), features.clone().requires_grad_()
+    cases: dict[str, Callable[[], object]] = {}
+    for backend in ("warp", "reference"):
+        def lift(p: torch.Tensor, f: torch.Tensor, backend: str = backend):
+            return camera_lift(p, f, cams["cam2ego"], cams["intrinsics"], cams["img_aug_rot"], cams["img_aug_trans"],
+                               cams["bev_aug"], depth_bins=(1.0, 1.0 + 0.5 * bins, 0.5),
+                               feature_stride=lift_bench.STRIDE, k=4, backend=backend)
+
+        def forward(lift=lift) -> None:
+            with torch.no_grad():
+                lift(probs, features)
+
+        def forward_backward(lift=lift) -> None:
+            out = lift(p_leaf, f_leaf)
+            torch.autograd.grad(out.features, (p_leaf, f_leaf), torch.ones_like(out.features))
+
+        cases[f"camera_lift {backend} b{batch} fwd"] = forward
+        cases[f"camera_lift {backend} b{batch} fwd+bwd"] = forward_backward
+    return cases
+
+
+def subm_cases(dtype: torch.dtype) -> dict[str, Callable[[], object]]:
+    from unilion.autograd.subm_conv import build_kernel_map
+
+    coords, _ = subm_bench.workload(100_000, 0.35)
+    coords = coords.cuda()
+    gen = torch.Generator().manual_seed(1)
+    channels = subm_bench.CHANNELS
+    features = torch.randn(coords.shape[0], channels, generator=gen).to("cuda", dtype)
+    weight = (torch.randn(3, 3, 3, channels, channels, generator=gen) / math.sqrt(27 * channels)).to("cuda", dtype)
+    kmap = build_kernel_map(coords, subm_bench.SPATIAL_SHAPE, 3, backend="reference")
+    calls = subm_bench._ours("warp", features, coords, weight, kmap)
+    return {f"subm_conv3d {name} {str(dtype)[6:]}": fn for name, fn in calls.items() if "map+fwd" not in name}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ops", nargs="+", default=["lift", "subm"], choices=["lift", "subm"])
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--rows", type=int, default=12)
+    args = parser.parse_args()
+    print(torch.cuda.get_device_name(), flush=True)
+    cases: dict[str, Callable[[], object]] = {}
+    if "lift" in args.ops:
+        cases.update(lift_cases(1))
+    if "subm" in args.ops:
+        cases.update(subm_cases(torch.float32))
+        cases.update(subm_cases(torch.float16))
+    for name, fn in cases.items():
+        report(name, fn, args.steps, args.rows)
+
+
+if __name__ == "__main__":
+    main()
