@@ -115,9 +115,9 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
         #                           threads per (chunk, channel) in the chunk-parallel backward, u unrolled
         #                           step loops in the forward kernels and chunk_carries
         chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
-        plan = warp_scan.Plan(spec != "seq", chunk, sub, "f" in flags, "a" not in flags, "s" in flags, "b" in flags,
-                              "t" not in flags, 2 if "p" in flags else 1,
-                              "u" in flags)
+        plan = warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
+                              keep_starts="s" in flags, by_state="b" in flags, shuffle="t" not in flags,
+                              split=2 if "p" in flags else 1, unroll="u" in flags)
         out, _, saved = warp_scan.forward(*args, True, plan)
         grads = warp_scan.backward(grad, None, *args, saved, plan)
         if first is None:
