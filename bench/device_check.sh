@@ -5,7 +5,8 @@
 # STEPS (space-separated: tests ops scan mixer subm lift profile backbone backbone_ref) picks a subset; SCAN_BACKENDS the scan's backends
 # (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
 # SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times; SCAN_ARGS more bench arguments
-# (e.g. --kernel-times).
+# (e.g. --kernel-times); TESTS_PATHS / TESTS_K the test files and -k expression of the tests step (tests, cuda);
+# SCAN_DEVICE / SCAN_SHAPE a local dry run of the scan step (e.g. cpu, "2 64 256 16").
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1
@@ -23,11 +24,12 @@ step() {  # step NAME TIMEOUT_S COMMAND...: run with a time limit, log to $OUT/N
 scan_backends=${SCAN_BACKENDS:-warp taichi reference}
 for name in $steps; do  # in the order given
   case $name in
-    tests) step tests "${TESTS_TIMEOUT:-400}" python3 -m pytest -q -p no:cacheprovider tests -k cuda ${TESTS_ARGS:-} ;;
+    tests) step tests "${TESTS_TIMEOUT:-400}" python3 -m pytest -q -p no:cacheprovider ${TESTS_PATHS:-tests} \
+      -k "${TESTS_K:-cuda}" ${TESTS_ARGS:-} ;;
     scan) step scan "${SCAN_TIMEOUT:-400}" bash -c "for layout in ${SCAN_LAYOUTS:-contiguous time-major}; do
-      python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --layout \$layout \
+      python3 bench/bench_selective_scan.py --device ${SCAN_DEVICE:-cuda} --shape ${SCAN_SHAPE:-37 256 4096 16} --layout \$layout \
       --backends $scan_backends --warp-plans ${SCAN_PLANS:-} --repeat 7 --warmup 2 ${SCAN_ARGS:-} &&
-      python3 bench/bench_selective_scan.py --device cuda --shape 37 256 4096 16 --dtype bfloat16 --layout \$layout \
+      python3 bench/bench_selective_scan.py --device ${SCAN_DEVICE:-cuda} --shape ${SCAN_SHAPE:-37 256 4096 16} --dtype bfloat16 --layout \$layout \
       --backends $scan_backends --repeat 7 --warmup 2; done" ;;
     ops) step ops 100 python3 bench/gpu.py --out "$OUT/ops.json" ;;
     mixer) step mixer 150 python3 bench/bench_mamba_mixer.py --device cuda ${MIXER_ARGS:-} ;;
