@@ -142,8 +142,9 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA-only schedule options need a GPU")
-@pytest.mark.parametrize("options", [dict(), dict(split=2), dict(split=2, keep_starts=True), dict(shuffle=False),
-                                     dict(keep_starts=True), dict(chunk=8, sub=1, by_state=True)], ids=str)
+@pytest.mark.parametrize("options", [dict(), dict(shuffle=True), dict(shuffle=True, split=2),
+                                     dict(shuffle=True, split=2, keep_starts=True), dict(keep_starts=True),
+                                     dict(chunk=8, sub=1, by_state=True)], ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
 def test_warp_cuda_schedule_options_match_reference(options, case):

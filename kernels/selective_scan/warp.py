@@ -66,9 +66,8 @@ class Plan:
     #                            instead of recomputing each from the chunk start (quadratic in chunk / sub)
     by_state: bool = False  # chunk-parallel backward: loop over the N states outside the chunk's (unrolled)
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
-    shuffle: bool = True  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
-    #                       than tile sums
-    unroll: bool = False  # chunk-parallel: unroll the step loops of the forward kernels and chunk_carries
+    shuffle: bool = False  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
+    #                        than tile sums (opt-in until timed on a GPU)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1 or 2;
     #                 2 where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
 
@@ -101,15 +100,14 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = True, split: int = 1, unroll: bool = False) -> types.SimpleNamespace:
+             shuffle: bool = False, split: int = 1) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
     math (CUDA), whether the schedule is chunk-parallel (whose kernels read per-step arrays of any strides),
     and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
-    block reduction), and whether the per-chunk step loops of the forward kernels and ``chunk_carries`` are
-    unrolled (``Plan.unroll``)."""
+    block reduction)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -124,7 +122,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
     # by_state unrolls a chunk's steps (its per-step rows then live in registers)
-    options = {"enable_backward": False, "max_unroll": max(16, n, chunk if by_state or unroll else 0)}
+    options = {"enable_backward": False, "max_unroll": max(16, n, chunk if by_state else 0)}
     if not cuda:
         options["cpu_compiler_flags"] = _CPU_FLAGS
     elif fast_math:
@@ -428,24 +426,22 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     dts = map_softplus(dts)
                 if wp.static(gated):
                     gates = map_silu(load_chunk(z, pz, t0, t1, zero))
-            for i in range(CHUNK):  # constant trip count: unrolled under Plan.unroll
-                t = t0 + i
-                if t < t1:
-                    dt = zero
+            for t in range(t0, t1):
+                dt = zero
+                if wp.static(chunk_parallel):
+                    dt = step_dt(delta, pdelta, t, db, use_softplus)
+                else:
+                    dt = dts[t - t0]
+                ut = u[ix(pu, t)]
+                h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
+                y = wp.dot(Ct[bc + t], h) + dd * ut
+                if wp.static(gated):
                     if wp.static(chunk_parallel):
-                        dt = step_dt(delta, pdelta, t, db, use_softplus)
+                        zt = z[ix(pz, t)]
+                        y = y * silu1(zt)
                     else:
-                        dt = dts[t - t0]
-                    ut = u[ix(pu, t)]
-                    h = wp.cw_mul(vexp(dt * a), h) + (dt * ut) * Bt[bc + t]
-                    y = wp.dot(Ct[bc + t], h) + dd * ut
-                    if wp.static(gated):
-                        if wp.static(chunk_parallel):
-                            zt = z[ix(pz, t)]
-                            y = y * silu1(zt)
-                        else:
-                            y = y * gates[t - t0]
-                    out[ix(pout, t)] = y
+                        y = y * gates[t - t0]
+                out[ix(pout, t)] = y
         if item[3] == nchunks:
             last[row] = h
 
@@ -469,12 +465,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         db = bias[item[1]]
         h = vec()
         total = zero
-        for i in range(CHUNK):
-            t = t0 + i
-            if t < t1:
-                dt = step_dt(delta, pdelta, t, db, use_softplus)
-                h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
-                total += dt
+        for t in range(t0, t1):
+            dt = step_dt(delta, pdelta, t, db, use_softplus)
+            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
+            total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
 
@@ -523,16 +517,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         db = bias[item[1]]
         carry = vec()
         total = zero
-        for ir in range(CHUNK):
-            t = t0 + CHUNK - 1 - ir
-            if t < t1:
-                dy = dout[ix(pdout, t)]
-                if wp.static(gated):
-                    zt = z[ix(pz, t)]
-                    dy = dy * silu1(zt)
-                dt = step_dt(delta, pdelta, t, db, use_softplus)
-                carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
-                total += dt
+        for tr in range(t0, t1):
+            t = t1 - 1 - (tr - t0)
+            dy = dout[ix(pdout, t)]
+            if wp.static(gated):
+                zt = z[ix(pz, t)]
+                dy = dy * silu1(zt)
+            dt = step_dt(delta, pdelta, t, db, use_softplus)
+            carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
+            total += dt
         carries[row * nchunks + item[2]] = carry
         dt_sums[row * nchunks + item[2]] = total
 
@@ -957,7 +950,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     split = plan.split if plan.parallel and shuffled and n >= plan.split else 1
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
-                  plan.parallel and plan.by_state, plan.shuffle, split, plan.parallel and plan.unroll)
+                  plan.parallel and plan.by_state, plan.shuffle, split)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
