@@ -9,7 +9,7 @@
 # SCAN_DEVICE / SCAN_SHAPE a local dry run of the scan step (e.g. cpu, "2 64 256 16").
 set -uo pipefail
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1
-python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1
+rm -rf /tmp/proj && python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 1  # fresh: --target keeps an older copy
 export PYTHONPATH=/tmp/proj:$PYTHONPATH
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 steps=${STEPS:-tests ops scan mixer subm lift}

@@ -127,14 +127,14 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
 @pytest.mark.parametrize("chunk,sub,keep_starts,by_state", [(16, 4, False, False), (32, 2, False, False),
                                                             (32, 8, False, False),
                                                             (64, 64, False, False), (16, 4, True, False),
-                                                            (32, 2, True, False), (16, 1, False, True),
-                                                            (8, 1, False, True)])
+                                                            (32, 2, True, False), (64, 2, True, False),
+                                                            (16, 1, False, True), (8, 1, False, True)])
 @pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
 def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, case):
-    """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 32x2 is the CUDA default), run
-    on the CPU."""
+    """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 64x2 with kept sub-chunk starts
+    is the CUDA default, whose shuffles and thread pairs only run on CUDA), run on the CPU."""
     from unilion.kernels.selective_scan import warp
 
     check_plan_against_reference(warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state), case,

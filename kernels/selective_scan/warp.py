@@ -46,7 +46,7 @@ from unilion.kernels import warp_runtime
 
 CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHUNK states per channel)
 SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time (one sub-chunk per chunk)
-CHUNK_CUDA = 32      # CUDA: chunks x channels threads fill the GPU; 32x2 beat 16x2 and 16x4 (bench/RESULTS.md)
+CHUNK_CUDA = 64      # CUDA: 64x2 (kept starts, shuffles, split) beat 32x2 by 3 % fwd+bwd on an H100 (bench/RESULTS.md)
 SUB_CUDA = 2         # CUDA: a sub-chunk's states stay in registers (4 spills to local memory: bench/cuda_resources.py)
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 # Rows of the strides table a launch gets: (batch, dim, L) element strides of each per-step array.
@@ -67,7 +67,7 @@ class Plan:
     by_state: bool = False  # chunk-parallel backward: loop over the N states outside the chunk's (unrolled)
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
     shuffle: bool = False  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
-    #                        than tile sums (opt-in until timed on a GPU)
+    #                        than tile sums (on in the CUDA default: 11 % off chunk_backward on an H100)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1 or 2;
     #                 2 where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
 
@@ -80,8 +80,11 @@ class Plan:
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
         """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU."""
-        # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build
-        return Plan(True, CHUNK_CUDA, SUB_CUDA, True) if device.type == "cuda" else Plan(False, CHUNK, SUB_CPU)
+        # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk
+        # starts, warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100
+        if device.type != "cuda":
+            return Plan(False, CHUNK, SUB_CPU)
+        return Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2)
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
