@@ -1,7 +1,8 @@
-"""Per-kernel CUDA profile of the camera lift and the submanifold conv on the GPU machine (torch.profiler; Warp's
-kernels show under their generated names): where a call's time goes, kernels against host overhead.
+"""Per-kernel CUDA profile of the camera lift, the submanifold conv and the selective scan (through its autograd
+API) on the GPU machine (torch.profiler; Warp's kernels show under their generated names): where a call's time
+goes, kernels against host overhead.
 
-    python bench/profile_cuda.py [--ops lift subm] [--steps 5] [--rows 12]
+    python bench/profile_cuda.py [--ops lift subm scan] [--steps 5] [--rows 12]
 
 For every case: the wall time of one call (synchronised), the summed GPU kernel time per call, and the kernels
 taking the most GPU time. A wall time far above the kernel time means the call is bound by the host (launches,
@@ -19,6 +20,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 import bench_camera_lift as lift_bench
+import bench_selective_scan as scan_bench
 import bench_subm_conv as subm_bench
 from unilion.autograd.camera_lift import camera_lift
 
@@ -87,9 +89,15 @@ def subm_cases(dtype: torch.dtype) -> dict[str, Callable[[], object]]:
     return {f"subm_conv3d {name} {str(dtype)[6:]}": fn for name, fn in calls.items() if "map+fwd" not in name}
 
 
+def scan_cases() -> dict[str, Callable[[], object]]:
+    """The paper's first block, (37, 256, 4096, 16) float32 time-major, through ``selective_scan_fn``."""
+    calls = scan_bench.cases("warp", [37, 256, 4096, 16], "cuda", torch.float32, "time-major")
+    return {f"selective_scan warp {name}": fn for name, fn in calls.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ops", nargs="+", default=["lift", "subm"], choices=["lift", "subm"])
+    parser.add_argument("--ops", nargs="+", default=["lift", "subm"], choices=["lift", "subm", "scan"])
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--rows", type=int, default=12)
     args = parser.parse_args()
@@ -100,6 +108,8 @@ def main() -> None:
     if "subm" in args.ops:
         cases.update(subm_cases(torch.float32))
         cases.update(subm_cases(torch.float16))
+    if "scan" in args.ops:
+        cases.update(scan_cases())
     for name, fn in cases.items():
         report(name, fn, args.steps, args.rows)
 
