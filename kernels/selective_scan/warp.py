@@ -19,7 +19,9 @@ Two schedules (``Plan``):
   chunks, (3) every chunk reruns from its true start and writes y. Backward likewise for the reverse carry
   dL/dh: (1) every chunk's local carry from zero (needs only dy, C and dt), (2) the carry across chunks,
   (3) ``chunk_backward``: every chunk recomputes its states from its saved start, a sub-chunk of ``sub``
-  steps at a time held in registers, and runs the reverse recurrence. These kernels compute the pointwise
+  steps at a time held in registers, and runs the reverse recurrence. The CUDA default keeps the sub-chunk
+  starts of that recompute (``Plan.keep_starts``), sums dB/dC over a warp's channels with shuffles
+  (``Plan.shuffle``) and runs a (chunk, channel) on two threads with half of the states each (``Plan.split``). These kernels compute the pointwise
   factors per step and keep no per-thread arrays (nothing in CUDA local memory; ``bench/cuda_resources.py``
   checks), and read u, delta, z, dy of any strides: time-major ones (the mixer's) load coalesced. dA, dD,
   d(delta_bias) are summed per (channel, chunk) row and reduced after the launch.
