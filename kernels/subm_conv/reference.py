@@ -145,7 +145,7 @@ def _upcast(t: torch.Tensor) -> torch.Tensor:
 # reuses the forward drivers and their rulebook as it is.
 #
 # - ``gathered_forward`` / ``gathered_backward`` (CUDA): one gather of every pair's input row, one GEMM per
-#   offset, and one deterministic sum of each output's pair rows (``pair_rows``): ~30 launches a pass instead
+#   offset, and one deterministic sum of each output's pair rows (``output_pairs``): ~30 launches a pass instead
 #   of ~80 for gather / GEMM / scatter per offset (launches cost ~10 us of host time each), and every output
 #   row written once. Needs buffers of (pairs x channels) elements: 2 for the forward, 3 for the backward.
 # - ``tiled_forward`` (CPU): per tile of output rows, one gather of every offset's input rows, one GEMM per
@@ -170,18 +170,24 @@ def torch_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: Rulebook
             out.index_add_(0, rulebook.out_index[a:b], product[a:b].to(out.dtype))
 
 
-def pair_rows(rulebook: Rulebook) -> torch.Tensor:
-    """int32 [K, N]: the row of pair (offset o, output n) in the rulebook's pair list, -1 if none (and for the
-    centre); cached in ``rulebook.cache``."""
-    rows = rulebook.cache.get("pair_rows")
-    if rows is None:
-        if rulebook.starts[-1] >= 2**31:
-            raise ValueError(f"kernel_map: {rulebook.starts[-1]} pairs overflow int32 pair rows")
-        valid = rulebook.neighbors >= 0
-        valid[valid.shape[0] // 2] = False
-        rows = (torch.cumsum(valid.view(-1), 0, dtype=torch.int32) - 1).view_as(valid).masked_fill_(~valid, -1)
-        rulebook.cache["pair_rows"] = rows
-    return rows
+def output_pairs(rulebook: Rulebook) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each output's rows in the rulebook's pair list, as CSR: (row_start int32 [N + 1], rows int32 [P]), output
+    n's pairs being rows[row_start[n]:row_start[n + 1]] in offset order (the centre has none); cached in
+    ``rulebook.cache``. A row kernel then visits the ~P / N pairs of an output, not all K offsets."""
+    csr = rulebook.cache.get("output_pairs")
+    if csr is None:
+        num_pairs, n = rulebook.starts[-1], rulebook.neighbors.shape[1]
+        if num_pairs >= 2**31:
+            raise ValueError(f"kernel_map: {num_pairs} pairs overflow int32 pair rows")
+        # the pair list is offset-major, so a stable sort by output keeps each output's pairs in offset order
+        rows = torch.argsort(rulebook.out_index, stable=True).to(torch.int32)
+        out_index = rulebook.out_index
+        counts = torch.zeros(n, dtype=torch.int64, device=out_index.device)
+        counts.index_add_(0, out_index, torch.ones_like(out_index))  # (bincount would sync on CUDA for its size)
+        row_start = torch.zeros(n + 1, dtype=torch.int32, device=out_index.device)
+        torch.cumsum(counts, 0, out=row_start[1:])
+        csr = rulebook.cache["output_pairs"] = (row_start, rows)
+    return csr
 
 
 def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:

@@ -112,15 +112,14 @@ def _gather_rows(src: ti.types.ndarray(ndim=2), index: ti.types.ndarray(dtype=ti
 
 
 @ti.kernel
-def _sum_pair_rows(product: ti.types.ndarray(ndim=2), pair_rows: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                   out: ti.types.ndarray(ndim=2)):
-    # Each output summed by its own thread, in offset order: deterministic, no atomics.
+def _sum_pair_rows(product: ti.types.ndarray(ndim=2), row_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                   rows: ti.types.ndarray(dtype=ti.i32, ndim=1), out: ti.types.ndarray(ndim=2)):
+    # Each output summed by its own thread over its pairs (reference.output_pairs), in offset order:
+    # deterministic, no atomics.
     for n, c in ti.ndrange(out.shape[0], out.shape[1]):
         total = out[n, c]
-        for o in range(pair_rows.shape[0]):
-            r = pair_rows[o, n]
-            if r >= 0:
-                total += product[r, c]
+        for i in range(row_start[n], row_start[n + 1]):
+            total += product[rows[i], c]
         out[n, c] = total
 
 
@@ -135,7 +134,7 @@ def taichi_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: referen
     """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C]."""
     if out.numel():
         with taichi_runtime.on_device(out):
-            _sum_pair_rows(product, reference.pair_rows(rulebook), out)
+            _sum_pair_rows(product, *reference.output_pairs(rulebook), out)
 
 
 def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.PairSum] | None:

@@ -164,17 +164,17 @@ def gather_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lan
 
 
 @wp.kernel
-def sum_pair_rows(product: wp.array2d(dtype=Any), pair_rows: wp.array2d(dtype=wp.int32), lanes: int,
-                  out: wp.array2d(dtype=Any)):
-    """out[n] += product[pair_rows[o, n]] over the offsets o with a pair (converted to out's dtype): each output
-    is summed by its own threads, in offset order (deterministic, no atomics)."""
+def sum_pair_rows(product: wp.array2d(dtype=Any), row_start: wp.array(dtype=wp.int32),
+                  rows: wp.array(dtype=wp.int32), lanes: int, out: wp.array2d(dtype=Any)):
+    """out[n] += product[rows[i]] over output n's pairs i (``reference.output_pairs``, converted to out's dtype):
+    each output is summed by its own threads, in offset order (deterministic, no atomics)."""
     n, lane = wp.tid()
+    first = row_start[n]
+    last = row_start[n + 1]
     for c in range(lane, out.shape[1], lanes):
         total = out[n, c]
-        for o in range(pair_rows.shape[0]):
-            r = pair_rows[o, n]
-            if r >= 0:
-                total = total + type(total)(product[r, c])
+        for i in range(first, last):
+            total = total + type(total)(product[rows[i], c])
         out[n, c] = total
 
 
@@ -187,8 +187,9 @@ def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> No
 def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
     """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C]."""
     lanes = wc.channel_lanes(out, out.shape[1])
+    row_start, rows = reference.output_pairs(rulebook)
     wc.launch(sum_pair_rows, (out.shape[0], lanes),
-              [wc.arr(product), wc.arr(reference.pair_rows(rulebook)), lanes, wc.arr(out)], out)
+              [wc.arr(product), wc.arr(row_start), wc.arr(rows), lanes, wc.arr(out)], out)
 
 
 # The CPU driver's schedule ----------------------------------------------------------------------------------
