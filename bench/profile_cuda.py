@@ -2,17 +2,20 @@
 API) on the GPU machine (torch.profiler; Warp's kernels show under their generated names): where a call's time
 goes, kernels against host overhead.
 
-    python bench/profile_cuda.py [--ops lift subm scan] [--steps 5] [--rows 12]
+    python bench/profile_cuda.py [--ops lift subm scan] [--steps 5] [--rows 12] [--host]
 
 For every case: the wall time of one call (synchronised), the summed GPU kernel time per call, and the kernels
 taking the most GPU time. A wall time far above the kernel time means the call is bound by the host (launches,
-small ops, syncs), not by its kernels.
+small ops, syncs), not by its kernels; ``--host`` then lists the Python functions taking the most host time
+(cProfile, cumulative).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import math
+import pstats
 import time
 from collections.abc import Callable
 
@@ -25,7 +28,7 @@ import bench_subm_conv as subm_bench
 from unilion.autograd.camera_lift import camera_lift
 
 
-def report(name: str, fn: Callable[[], object], steps: int, rows: int) -> None:
+def report(name: str, fn: Callable[[], object], steps: int, rows: int, host: bool) -> None:
     for _ in range(3):
         fn()
     torch.cuda.synchronize()
@@ -45,6 +48,15 @@ def report(name: str, fn: Callable[[], object], steps: int, rows: int) -> None:
           flush=True)
     for e in sorted(kernels, key=lambda e: -e.self_device_time_total)[:rows]:
         print(f"  {e.self_device_time_total / 1e3 / steps:8.3f} ms  x{e.count // steps:<4d} {e.key[:110]}")
+    if host:
+        profiler = cProfile.Profile()
+        profiler.enable()
+        for _ in range(steps):
+            fn()
+        torch.cuda.synchronize()
+        profiler.disable()
+        print("  host time (cProfile, cumulative seconds over the steps):")
+        pstats.Stats(profiler).sort_stats("cumulative").print_stats(rows * 2)
 
 
 def lift_cases(batch: int) -> dict[str, Callable[[], object]]:
@@ -100,6 +112,7 @@ def main() -> None:
     parser.add_argument("--ops", nargs="+", default=["lift", "subm"], choices=["lift", "subm", "scan"])
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--rows", type=int, default=12)
+    parser.add_argument("--host", action="store_true", help="also list the Python functions by host time")
     args = parser.parse_args()
     print(torch.cuda.get_device_name(), flush=True)
     cases: dict[str, Callable[[], object]] = {}
@@ -111,7 +124,7 @@ def main() -> None:
     if "scan" in args.ops:
         cases.update(scan_cases())
     for name, fn in cases.items():
-        report(name, fn, args.steps, args.rows)
+        report(name, fn, args.steps, args.rows, args.host)
 
 
 if __name__ == "__main__":
