@@ -70,6 +70,8 @@ class Plan:
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
     shuffle: bool = False  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
     #                        than tile sums (on in the CUDA default: 11 % off chunk_backward on an H100)
+    keep_decays: bool = False  # chunk-parallel backward: keep a sub-chunk's decays exp(dt A) from the recompute
+    #                            for the reverse steps (registers) instead of computing them twice (untimed)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1 or 2;
     #                 2 where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
 
@@ -105,14 +107,15 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = False, split: int = 1) -> types.SimpleNamespace:
+             shuffle: bool = False, split: int = 1, keep_decays: bool = False) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
     math (CUDA), whether the schedule is chunk-parallel (whose kernels read per-step arrays of any strides),
     and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
-    block reduction)."""
+    block reduction; ``keep_decays`` whether it keeps a sub-chunk's decays from the recompute for the reverse
+    steps)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -681,6 +684,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dD_acc = zero
         dbias_acc = zero
         hs = psub_rows()
+        decays = psub_rows()
         span = chunk_span(item, length)
         t0 = span[0]
         t1 = span[1]
@@ -705,7 +709,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
                 for i in range(sub):
                     if s0 + i < t1:
-                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
+                        if wp.static(keep_decays):  # the reverse step reuses them: N / split exps a step fewer
+                            dti = step_dt(delta, pdelta, s0 + i, db, use_softplus)
+                            decays[i] = pvexp(dti * a)
+                            h = wp.cw_mul(decays[i], h) + (dti * u[ix(pu, s0 + i)]) * Bt[bc + (s0 + i) * split]
+                        else:
+                            h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
                     hs[i] = h
                 for ir in range(sub):
                     i = sub - 1 - ir
@@ -742,7 +751,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                             du[ix(pdu, t)] = dy * dd + dt * gb
                         dbias_acc += ddx
                         dD_acc += dy * ut
-                        carry = wp.cw_mul(pvexp(dt * a), g)
+                        if wp.static(keep_decays):
+                            carry = wp.cw_mul(decays[i], g)
+                        else:
+                            carry = wp.cw_mul(pvexp(dt * a), g)
         dA_rows[at * split + share] = dA_acc
         if share == 0:
             dD_rows[at] = dD_acc
@@ -955,7 +967,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     split = plan.split if plan.parallel and shuffled and n >= plan.split else 1
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
-                  plan.parallel and plan.by_state, plan.shuffle, split)
+                  plan.parallel and plan.by_state, plan.shuffle, split, plan.parallel and plan.keep_decays)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
