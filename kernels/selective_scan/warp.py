@@ -70,8 +70,9 @@ class Plan:
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
     shuffle: bool = False  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
     #                        than tile sums (on in the CUDA default: 11 % off chunk_backward on an H100)
-    keep_decays: bool = False  # chunk-parallel backward: keep a sub-chunk's decays exp(dt A) from the recompute
-    #                            for the reverse steps (registers) instead of computing them twice (untimed)
+    keep_decays: bool = False  # chunk-parallel backward: keep a sub-chunk's decays exp(dt A), dt and softplus'
+    #                            from the recompute for the reverse steps (registers) instead of computing them
+    #                            twice (untimed)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1 or 2;
     #                 2 where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
 
@@ -127,6 +128,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     psub_states = sub_states if split == 1 else wp.types.matrix(shape=(nsub, pn), dtype=scalar)
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
     psub_rows = sub_rows if split == 1 else wp.types.matrix(shape=(sub, pn), dtype=scalar)
+    sub_steps = wp.types.vector(length=sub, dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
     # by_state unrolls a chunk's steps (its per-step rows then live in registers)
@@ -685,6 +687,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dbias_acc = zero
         hs = psub_rows()
         decays = psub_rows()
+        dts = sub_steps()
+        dsps = sub_steps()
         span = chunk_span(item, length)
         t0 = span[0]
         t1 = span[1]
@@ -709,10 +713,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
                 for i in range(sub):
                     if s0 + i < t1:
-                        if wp.static(keep_decays):  # the reverse step reuses them: N / split exps a step fewer
-                            dti = step_dt(delta, pdelta, s0 + i, db, use_softplus)
-                            decays[i] = pvexp(dti * a)
-                            h = wp.cw_mul(decays[i], h) + (dti * u[ix(pu, s0 + i)]) * Bt[bc + (s0 + i) * split]
+                        if wp.static(keep_decays):  # the reverse step reuses them: N / split + 3 exps a step fewer
+                            x = delta[ix(pdelta, s0 + i)] + db
+                            dts[i] = x
+                            dsps[i] = one
+                            if use_softplus != 0:
+                                dts[i] = softplus1(x)
+                                dsps[i] = sigmoid1(x)
+                            decays[i] = pvexp(dts[i] * a)
+                            h = wp.cw_mul(decays[i], h) + (dts[i] * u[ix(pu, s0 + i)]) * Bt[bc + (s0 + i) * split]
                         else:
                             h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
                     hs[i] = h
@@ -721,12 +730,16 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     t = s0 + i
                     if t < t1:
                         h = hs[i]
-                        x = delta[ix(pdelta, t)] + db
-                        dt = x
-                        dsp = one
-                        if use_softplus != 0:
-                            dt = softplus1(x)
-                            dsp = sigmoid1(x)
+                        if wp.static(keep_decays):
+                            dt = dts[i]
+                            dsp = dsps[i]
+                        else:
+                            x = delta[ix(pdelta, t)] + db
+                            dt = x
+                            dsp = one
+                            if use_softplus != 0:
+                                dt = softplus1(x)
+                                dsp = sigmoid1(x)
                         ut = u[ix(pu, t)]
                         bt = Bt[bc + t * split]
                         ct = Ct[bc + t * split]
@@ -734,9 +747,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         if wp.static(gated):
                             zt = z[ix(pz, t)]
                             yt = share_sum(wp.dot(ct, h)) + dd * ut
-                            if share == 0:
-                                dz[ix(pdz, t)] = dy * yt * dsilu1(zt)
-                            dy = dy * silu1(zt)
+                            if wp.static(keep_decays):  # one exp: silu = z sg, silu' = sg (1 + z (1 - sg))
+                                sg = sigmoid1(zt)
+                                if share == 0:
+                                    dz[ix(pdz, t)] = dy * yt * (sg * (one + zt * (one - sg)))
+                                dy = dy * (zt * sg)
+                            else:
+                                if share == 0:
+                                    dz[ix(pdz, t)] = dy * yt * dsilu1(zt)
+                                dy = dy * silu1(zt)
                         g = carry + dy * ct
                         dtu = dt * ut
                         add_dC_dB_share(dCt, dBt, dC_flat, dB_flat, (bc - share) // split + t, dy * h, dtu * g,
