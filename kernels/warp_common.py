@@ -185,6 +185,11 @@ def arr(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return warp_runtime.array(tensor, dtype)
 
 
+def karg(tensor: torch.Tensor, dtype: Any = None) -> Any:
+    """``tensor`` as a launch argument of a kernel with concrete array types (``warp_runtime.kernel_array``)."""
+    return warp_runtime.kernel_array(tensor, dtype)
+
+
 def sort_pairs(keys: torch.Tensor, values: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Stable radix sort of int64 ``keys`` (low ``bits`` bits) with int64 ``values``; returns new tensors."""
     n = keys.shape[0]

@@ -55,6 +55,15 @@ def array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return warp().from_torch(tensor, dtype=dtype, requires_grad=False)
 
 
+def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
+    """A zero-copy Warp array descriptor over ``tensor`` for a launch of a kernel with concrete (not ``Any``)
+    array types: 2-3x cheaper to build and to pass than ``array``'s ``wp.array`` (the launch skips its checks).
+    It holds a reference to ``tensor``, as a ``wp.array`` from ``from_torch`` does."""
+    descriptor = warp().from_torch(tensor, dtype=dtype, requires_grad=False, return_ctype=True)
+    descriptor._tensor = tensor
+    return descriptor
+
+
 def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int | None = None) -> None:
     """Launch ``kernel`` on ``like``'s device and, on CUDA, on PyTorch's current stream (``block_dim``: threads
     per block on CUDA, Warp's default when None)."""

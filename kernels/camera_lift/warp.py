@@ -338,7 +338,7 @@ def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
     while channels % width:
         width //= 2
     vector = wp.types.vector(length=width, dtype=wp.float64 if tensor.dtype == torch.float64 else wp.float32)
-    return wc.arr(tensor.view(rows, channels // width, width), vector), width
+    return wc.karg(tensor.view(rows, channels // width, width), vector), width
 
 
 def _scalar_name(dtype: torch.dtype) -> str:
@@ -361,29 +361,30 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     bits = tiles.view(torch.int32) if packed else torch.empty((0, 0, 0, lanes), dtype=torch.int32, device=device)
     kernel = _candidates_kernel(grid.k, _scalar_name(rows.dtype), lanes, packed)
     _launch_pixels(kernel, batch * cams * hw // lanes, 1,
-                   [wc.arr(bits, wp.types.vector(length=lanes, dtype=wp.int32)), wc.arr(tiles),
-                    bin_bits(depth_bins), wc.arr(params), cams, width, wp.vec2d(*grid.pixel_step),
+                   [wc.karg(bits, wp.types.vector(length=lanes, dtype=wp.int32)), wc.karg(tiles),
+                    bin_bits(depth_bins), wc.karg(params), cams, width, wp.vec2d(*grid.pixel_step),
                     wp.vec2d(grid.depth_start, grid.depth_step), wp.vec3d(*grid.range_min),
                     wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size), shape_xyz, int(grid.weight_by_prob),
-                    wc.arr(keys), wc.arr(bins), wc.arr(weights),
-                    wc.arr(weights.view(torch.int32) if packed else bits.view(-1))], rows, grain=1024 // lanes)
+                    wc.karg(keys), wc.karg(bins), wc.karg(weights),
+                    wc.karg(weights.view(torch.int32) if packed else bits.view(-1))], rows, grain=1024 // lanes)
 
     unique, inverse, counts = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
     m = unique.shape[0]
     coords = torch.empty((m, 4), dtype=torch.int32, device=device)
-    wc.launch(wc.decode_keys, m, [wc.arr(unique), shape_xyz, wc.arr(coords)], rows)
+    wc.launch(wc.decode_keys, m, [wc.karg(unique), shape_xyz, wc.karg(coords)], rows)
     out = torch.empty((m, channels), dtype=rows.dtype, device=device)
     if channels and m:
         # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels
         starts, total = wc.exclusive_scan(counts)
         order = torch.empty(total, dtype=torch.int32, device=device)
         filled = torch.zeros(m, dtype=torch.int32, device=device)
-        wc.launch(group_by_voxel, keys.shape[0], [wc.arr(inverse), wc.arr(starts), wc.arr(filled), wc.arr(order)], rows)
+        wc.launch(group_by_voxel, keys.shape[0],
+                  [wc.karg(inverse), wc.karg(starts), wc.karg(filled), wc.karg(order)], rows)
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
         summed, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
-        _launch_pixels(summed, m, lanes, [wc.arr(order), wc.arr(starts), wc.arr(counts), row_vectors,
-                                          wc.arr(weights), lanes, _rows(out)[0]], rows)
+        _launch_pixels(summed, m, lanes, [wc.karg(order), wc.karg(starts), wc.karg(counts), row_vectors,
+                                          wc.karg(weights), lanes, _rows(out)[0]], rows)
     return coords, out, inverse, bins, weights
 
 
@@ -401,10 +402,10 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
     lanes = wc.channel_lanes(rows, channels // width_v)
     _, backward = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
     _launch_pixels(backward, pixels, lanes,
-                   [_rows(grad_out)[0], row_vectors, wc.arr(inverse), wc.arr(bins), wc.arr(weights), lanes,
+                   [_rows(grad_out)[0], row_vectors, wc.karg(inverse), wc.karg(bins), wc.karg(weights), lanes,
                     probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),
                     _rows(grad_rows if need_rows else rows[:0])[0],
-                    wc.arr(grad_probs.view(-1) if need_probs else rows.new_empty(0))], rows)
+                    wc.karg(grad_probs.view(-1) if need_probs else rows.new_empty(0))], rows)
     return grad_rows, grad_probs
 
 

@@ -50,9 +50,9 @@ def bitmap_ranks(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.
     """Bit table of the keys: (words int32 [W], per-word exclusive offsets int32 [W], set-bit total)."""
     num_words = max_key // 32 + 1
     words = torch.zeros(num_words, dtype=torch.int32, device=keys.device)
-    wc.launch(wc.mark_bits, keys.shape[0], [wc.arr(keys), wc.arr(words, wc.wp.uint32)], keys)
+    wc.launch(wc.mark_bits, keys.shape[0], [wc.karg(keys), wc.karg(words, wc.wp.uint32)], keys)
     popcounts = torch.empty_like(words)
-    wc.launch(wc.word_popcounts, num_words, [wc.arr(words, wc.wp.uint32), wc.arr(popcounts)], keys)
+    wc.launch(wc.word_popcounts, num_words, [wc.karg(words, wc.wp.uint32), wc.karg(popcounts)], keys)
     offsets, total = wc.exclusive_scan(popcounts)
     return words, offsets, total
 
@@ -60,11 +60,11 @@ def bitmap_ranks(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.
 def _unique_dense(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     words, offsets, m = bitmap_ranks(keys, max_key)
     unique = torch.empty(m, dtype=torch.int64, device=keys.device)
-    wc.launch(wc.emit_set_bits, words.shape[0], [wc.arr(words, wc.wp.uint32), wc.arr(offsets), wc.arr(unique)], keys)
+    wc.launch(wc.emit_set_bits, words.shape[0], [wc.karg(words, wc.wp.uint32), wc.karg(offsets), wc.karg(unique)], keys)
     inverse = torch.empty_like(keys)
     counts = torch.zeros(m, dtype=torch.int32, device=keys.device)
     wc.launch(wc.rank_by_bitmap, keys.shape[0],
-              [wc.arr(keys), wc.arr(words, wc.wp.uint32), wc.arr(offsets), wc.arr(inverse), wc.arr(counts)], keys)
+              [wc.karg(keys), wc.karg(words, wc.wp.uint32), wc.karg(offsets), wc.karg(inverse), wc.karg(counts)], keys)
     return unique, inverse, counts
 
 
@@ -74,20 +74,20 @@ def _unique_hashed(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torc
     capacity = table_capacity(n)
     table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
     slot_of = torch.empty(n, dtype=torch.int64, device=device)
-    wc.launch(wc.hash_insert, n, [wc.arr(keys), wc.arr(table), capacity - 1, wc.arr(slot_of)], keys)
+    wc.launch(wc.hash_insert, n, [wc.karg(keys), wc.karg(table), capacity - 1, wc.karg(slot_of)], keys)
 
     counter = torch.zeros(1, dtype=torch.int32, device=device)
     unsorted_keys = torch.empty(n, dtype=torch.int64, device=device)
     unsorted_slots = torch.empty(n, dtype=torch.int64, device=device)
     wc.launch(wc.compact_table, capacity,
-              [wc.arr(table), wc.arr(counter), wc.arr(unsorted_keys), wc.arr(unsorted_slots)], keys)
+              [wc.karg(table), wc.karg(counter), wc.karg(unsorted_keys), wc.karg(unsorted_slots)], keys)
     m = int(counter.item())
     unique, slots = wc.sort_pairs(unsorted_keys[:m], unsorted_slots[:m], key_bits(max_key))
 
     rank_of_slot = torch.empty(capacity, dtype=torch.int64, device=device)
-    wc.launch(wc.rank_slots, m, [wc.arr(slots), wc.arr(rank_of_slot)], keys)
+    wc.launch(wc.rank_slots, m, [wc.karg(slots), wc.karg(rank_of_slot)], keys)
     inverse = torch.empty(n, dtype=torch.int64, device=device)
     counts = torch.zeros(m, dtype=torch.int32, device=device)
-    wc.launch(wc.inverse_and_counts, n, [wc.arr(slot_of), wc.arr(rank_of_slot), wc.arr(inverse), wc.arr(counts)],
+    wc.launch(wc.inverse_and_counts, n, [wc.karg(slot_of), wc.karg(rank_of_slot), wc.karg(inverse), wc.karg(counts)],
               keys)
     return unique, inverse, counts

@@ -932,17 +932,17 @@ def _rows(t: torch.Tensor, vec: Any) -> Any:
     flat = t.reshape(-1, t.shape[-1])
     if flat.stride(-1) != 1:  # torch calls size-1 dims contiguous whatever their stride (N = 1)
         flat = flat.as_strided(flat.shape, (flat.shape[-1], 1))
-    return warp_runtime.array(flat, dtype=vec)
+    return warp_runtime.kernel_array(flat, dtype=vec)
 
 
 def _flat(t: torch.Tensor) -> Any:
-    return warp_runtime.array(t.reshape(-1))
+    return warp_runtime.kernel_array(t.reshape(-1))
 
 
 def _span(t: torch.Tensor) -> Any:
     """A flat Warp array over the storage ``t`` spans (any non-negative strides), indexed with ``t.stride()``."""
     span = 1 + sum((size - 1) * stride for size, stride in zip(t.shape, t.stride())) if t.numel() else 0
-    return warp_runtime.array(torch.as_strided(t, (span,), (1,), t.storage_offset()))
+    return warp_runtime.kernel_array(torch.as_strided(t, (span,), (1,), t.storage_offset()))
 
 
 def _strides_table(like: torch.Tensor, tensors: dict[int, torch.Tensor | None]) -> Any:
@@ -956,7 +956,7 @@ def _device_strides(rows: tuple[tuple[int, ...], ...], device: torch.device) -> 
     """A strides table on ``device``, built once per layout (a host-to-device copy per launch would sync);
     the tensor is kept with its Warp view."""
     table = torch.tensor(rows, dtype=torch.int32).to(device)
-    return table, warp_runtime.array(table, dtype=warp_runtime.warp().vec3i)
+    return table, warp_runtime.kernel_array(table, dtype=warp_runtime.warp().vec3i)
 
 
 def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
