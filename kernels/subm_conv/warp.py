@@ -122,28 +122,28 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
     coords = coords.contiguous()
     z_size, y_size, x_size = spatial_shape
     keys = torch.empty(n, dtype=torch.int64, device=device)
-    wc.launch(wc.linear_keys, n, [wc.arr(coords), wp.vec3l(1, 1, 1), wp.vec3l(x_size, y_size, z_size),
-                                  wc.arr(keys)], coords)
+    wc.launch(wc.linear_keys, n, [wc.karg(coords), wp.vec3l(1, 1, 1), wp.vec3l(x_size, y_size, z_size),
+                                  wc.karg(keys)], coords)
     capacity = table_capacity(n)
     table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
     slot_of = torch.empty(n, dtype=torch.int64, device=device)
-    wc.launch(wc.hash_insert, n, [wc.arr(keys), wc.arr(table), capacity - 1, wc.arr(slot_of)], coords)
+    wc.launch(wc.hash_insert, n, [wc.karg(keys), wc.karg(table), capacity - 1, wc.karg(slot_of)], coords)
     owner = torch.full((capacity,), -1, dtype=torch.int32, device=device)
-    wc.launch(claim_slots, n, [wc.arr(slot_of), wc.arr(owner)], coords)
+    wc.launch(claim_slots, n, [wc.karg(slot_of), wc.karg(owner)], coords)
     duplicates = torch.zeros(1, dtype=torch.int32, device=device)
-    wc.launch(count_duplicates, n, [wc.arr(slot_of), wc.arr(owner), wc.arr(duplicates)], coords)
-    wc.launch(identity_row, n, [num_offsets // 2, wc.arr(table_out)], coords)
+    wc.launch(count_duplicates, n, [wc.karg(slot_of), wc.karg(owner), wc.karg(duplicates)], coords)
+    wc.launch(identity_row, n, [num_offsets // 2, wc.karg(table_out)], coords)
     if num_offsets > 1:
         # CUDA: a thread per (voxel, offset). CPU: all offsets of a voxel per thread (~25% faster), and the
         # voxels split over a few concurrent launches (no two threads write one entry).
         half = num_offsets // 2
         per_thread = 1 if device.type == "cuda" else half
-        args = [wc.arr(coords), wc.arr(table), wc.arr(owner), capacity - 1, wp.vec3i(*spatial_shape),
+        args = [wc.karg(coords), wc.karg(table), wc.karg(owner), capacity - 1, wp.vec3i(*spatial_shape),
                 wp.vec3i(*kernel_size), wp.vec3i(*dilation)]
 
         def lookup(first: int, count: int) -> None:
             wc.launch(lookup_neighbors, (count, -(-half // per_thread)),
-                      args + [first, per_thread, wc.arr(table_out)], coords)
+                      args + [first, per_thread, wc.karg(table_out)], coords)
 
         if device.type == "cuda":
             lookup(0, n)
