@@ -110,14 +110,15 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     calls: dict[str, dict[str, Callable[[], None]]] = {}
     first = None
     for name in plans:
-        spec = name.rstrip("afsbwpd")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk
+        spec = name.rstrip("afsbwpqd")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk
         flags = name[len(spec):]  # starts, b backward state by state, w block reduction by warp shuffles, p two
-        #                           threads per (chunk, channel) in the chunk-parallel backward (needs w), d
+        #                           threads per (chunk, channel) in the chunk-parallel backward (needs w; q four), d
         #                           backward keeps the sub-chunk decays
         chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
         plan = warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
                               keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
-                              split=2 if "p" in flags else 1, keep_decays="d" in flags)
+                              split=4 if "q" in flags else 2 if "p" in flags else 1,
+                              keep_decays="d" in flags)
         out, _, saved = warp_scan.forward(*args, True, plan)
         grads = warp_scan.backward(grad, None, *args, saved, plan)
         if first is None:
@@ -176,7 +177,8 @@ def main() -> None:
                         help="Warp schedules timed alone (suffixes f: CUDA fast math; a: dB/dC by plain atomics; "
                              "s: backward keeps the sub-chunk starts; b: backward state by state; "
                              "w: dB/dC block reduction by warp shuffles, not tile sums; p: two threads per (chunk, channel) "
-                             "in the backward, each with half of the states (with w); d: backward keeps the sub-chunk decays)")
+                             "in the backward, each with half of the states (with w; q: four threads); d: backward keeps the "
+                             "sub-chunk decays)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape

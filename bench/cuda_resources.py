@@ -47,7 +47,7 @@ def cubin_resources(path: Path) -> dict[str, int]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--plans", nargs="+", default=["32x2"], metavar="CHUNKxSUB[s|b|w|p|d]")
+    parser.add_argument("--plans", nargs="+", default=["32x2"], metavar="CHUNKxSUB[s|b|w|p|q|d]")
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--n", type=int, default=16, help="state size")
     args = parser.parse_args()
@@ -58,13 +58,13 @@ def main() -> None:
     wp.init()
     print(f"{'plan':<8}{'kernel':<16}{'registers':>10}{'stack B':>9}")
     for plan in args.plans:
-        spec = plan.rstrip("sbwpd")  # suffixes: s Plan.keep_starts, b Plan.by_state, w Plan.shuffle,
+        spec = plan.rstrip("sbwpqd")  # suffixes: s Plan.keep_starts, b Plan.by_state, w Plan.shuffle,
         #                            p two threads per (chunk, channel) in chunk_backward (Plan.split 2),
         #                            d Plan.keep_decays
         chunk, sub = map(int, spec.split("x"))
         flags = plan[len(spec):]
         ks = warp_scan._kernels(args.n, "float32", True, True, True, chunk, sub, True, True, "s" in flags, "b" in flags,
-                               "w" in flags, 2 if "p" in flags else 1,
+                               "w" in flags, 4 if "q" in flags else 2 if "p" in flags else 1,
                                "d" in flags)
         with tempfile.TemporaryDirectory() as tmp:
             for name in KERNELS:

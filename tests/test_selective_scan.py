@@ -145,6 +145,7 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
 @pytest.mark.parametrize("options", [dict(), dict(shuffle=True), dict(shuffle=True, split=2),
                                      dict(shuffle=True, split=2, keep_starts=True), dict(keep_starts=True),
                                      dict(shuffle=True, split=2, keep_starts=True, keep_decays=True),
+                                     dict(shuffle=True, split=4, keep_starts=True, keep_decays=True),
                                      dict(chunk=8, sub=1, by_state=True)], ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)

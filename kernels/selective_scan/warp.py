@@ -73,14 +73,14 @@ class Plan:
     keep_decays: bool = False  # chunk-parallel backward: keep a sub-chunk's decays exp(dt A), dt and softplus'
     #                            from the recompute for the reverse steps (registers) instead of computing them
     #                            twice (untimed)
-    split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1 or 2;
-    #                 2 where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
+    split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1, 2 or
+    #                 4 <= N where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
             raise ValueError(f"plan: chunk ({self.chunk}) must be a positive multiple of sub ({self.sub})")
-        if self.split not in (1, 2):
-            raise ValueError(f"plan: split must be 1 or 2, got {self.split}")
+        if self.split not in (1, 2, 4):
+            raise ValueError(f"plan: split must be 1, 2 or 4, got {self.split}")
 
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
@@ -312,8 +312,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     # With ``split`` lanes per channel (adjacent lanes, each N / split states) the halvings skip the lowest
     # lane bits, which tell the lane's share of the states.
     shuffled = tiled and shuffle and n <= 16 and n & (n - 1) == 0
-    if split != 1 and not (shuffled and split == 2 and n >= 2):
-        raise ValueError(f"split {split}: needs 2 and the shuffled block reduction (CUDA, power-of-two N <= 16)")
+    if split != 1 and not (shuffled and split in (2, 4) and n >= split):
+        raise ValueError(f"split {split}: needs 2 or 4 (<= N) and the shuffled block reduction (CUDA, power-of-two "
+                         f"N <= 16)")
 
     @wp.func_native(_SHFL_XOR)
     def shfl_xor(x: scalar, lanes: int) -> scalar: ...
@@ -395,8 +396,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     @wp.func(inline=True)
     def share_sum(x: scalar) -> scalar:
         """x summed over the ``split`` lanes of a channel (each holding its share of the N states)."""
-        if wp.static(split == 2):
-            return x + shfl_xor(x, 1)
+        if wp.static(split >= 2):
+            x = x + shfl_xor(x, 1)
+        if wp.static(split == 4):
+            x = x + shfl_xor(x, 2)
         return x
 
     @wp.kernel(module="unique", module_options=options)
