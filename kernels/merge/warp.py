@@ -19,9 +19,9 @@ def merge_coords(coords: torch.Tensor, spatial_shape: tuple[int, int, int], down
     z_size, y_size, x_size = merged_shape(spatial_shape, downscale)
     shape = wp.vec3l(x_size, y_size, z_size)
     keys = torch.empty(n, dtype=torch.int64, device=coords.device)
-    wc.launch(wc.linear_keys, n, [wc.arr(coords), wp.vec3l(*downscale), shape, wc.arr(keys)], coords)
+    wc.launch(wc.linear_keys, n, [wc.karg(coords), wp.vec3l(*downscale), shape, wc.karg(keys)], coords)
     batch_bound = int(coords[:, 0].max()) + 1 if n else 1
     unique, inverse, counts = unique_keys(keys, max_key=batch_bound * z_size * y_size * x_size - 1)
     out = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=coords.device)
-    wc.launch(wc.decode_keys, unique.shape[0], [wc.arr(unique), shape, wc.arr(out)], coords)
+    wc.launch(wc.decode_keys, unique.shape[0], [wc.karg(unique), shape, wc.karg(out)], coords)
     return out, inverse, counts

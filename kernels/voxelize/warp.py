@@ -57,6 +57,6 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, range_min: tuple[flo
     batch_bound = int(batch_idx.max()) + 1 if batch_idx.shape[0] else 1
     unique, point2voxel, counts = unique_keys(keys, max_key=batch_bound * z_size * y_size * x_size - 1)
     coords = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=points.device)
-    wc.launch(wc.decode_keys, unique.shape[0], [wc.arr(unique), wp.vec3l(x_size, y_size, z_size), wc.arr(coords)],
+    wc.launch(wc.decode_keys, unique.shape[0], [wc.karg(unique), wp.vec3l(x_size, y_size, z_size), wc.karg(coords)],
               points)
     return coords, point2voxel, counts

@@ -95,8 +95,8 @@ def sorted_order(keys: torch.Tensor, max_key: int) -> torch.Tensor:
         words, offsets, distinct = bitmap_ranks(keys, max_key)
         if distinct == n:
             order = torch.empty_like(keys)
-            wc.launch(order_from_bitmap, n, [wc.arr(keys), wc.arr(words, wp.uint32), wc.arr(offsets), wc.arr(order)],
-                      keys)
+            wc.launch(order_from_bitmap, n,
+                      [wc.karg(keys), wc.karg(words, wp.uint32), wc.karg(offsets), wc.karg(order)], keys)
             return order
     _, order = wc.sort_pairs(keys, torch.arange(n, device=keys.device), key_bits(max_key))
     return order
@@ -110,11 +110,11 @@ def group_maps(order: torch.Tensor, coords: torch.Tensor, counts: torch.Tensor, 
     torch.cumsum(padded, 0, out=padded_start[1:])
     total = int(padded_start[-1])
     gather = torch.empty(total, dtype=torch.int64, device=coords.device)
-    wc.launch(gather_map, total, [wc.arr(order), wc.arr(counts), wc.arr(start), wc.arr(padded_start),
-                                  wp.int64(group_size), wc.arr(gather)], coords)
+    wc.launch(gather_map, total, [wc.karg(order), wc.karg(counts), wc.karg(start), wc.karg(padded_start),
+                                  wp.int64(group_size), wc.karg(gather)], coords)
     scatter = torch.empty(coords.shape[0], dtype=torch.int64, device=coords.device)
     wc.launch(scatter_map, coords.shape[0],
-              [wc.arr(order), wc.arr(coords), wc.arr(start), wc.arr(padded_start), wc.arr(scatter)], coords)
+              [wc.karg(order), wc.karg(coords), wc.karg(start), wc.karg(padded_start), wc.karg(scatter)], coords)
     return gather, scatter
 
 
@@ -126,10 +126,10 @@ def window_partition(coords: torch.Tensor, spatial_shape: tuple[int, int, int], 
     n = coords.shape[0]
     keys_x = torch.empty(n, dtype=torch.int64, device=coords.device)
     keys_y = torch.empty_like(keys_x)
-    wc.launch(order_keys_kernel, n, [wc.arr(coords), wp.vec3l(*layout.window), wp.vec3l(*layout.shift),
-                                     wp.vec3l(*layout.num_windows), wc.arr(keys_x), wc.arr(keys_y)], coords)
+    wc.launch(order_keys_kernel, n, [wc.karg(coords), wp.vec3l(*layout.window), wp.vec3l(*layout.shift),
+                                     wp.vec3l(*layout.num_windows), wc.karg(keys_x), wc.karg(keys_y)], coords)
     counts = torch.zeros(batch_size, dtype=torch.int64, device=coords.device)
-    wc.launch(count_samples, n, [wc.arr(coords), wc.arr(counts)], coords)
+    wc.launch(count_samples, n, [wc.karg(coords), wc.karg(counts)], coords)
     max_key = batch_size * layout.key_bound - 1
     out = []
     for keys in (keys_x, keys_y):
