@@ -21,14 +21,16 @@ Two schedules (``Plan``):
   (3) ``chunk_backward``: every chunk recomputes its states from its saved start, a sub-chunk of ``sub``
   steps at a time held in registers, and runs the reverse recurrence. The CUDA default keeps the sub-chunk
   starts of that recompute (``Plan.keep_starts``), sums dB/dC over a warp's channels with shuffles
-  (``Plan.shuffle``) and runs a (chunk, channel) on two threads with half of the states each (``Plan.split``). These kernels compute the pointwise
-  factors per step and keep no per-thread arrays (nothing in CUDA local memory; ``bench/cuda_resources.py``
-  checks), and read u, delta, z, dy of any strides: time-major ones (the mixer's) load coalesced. dA, dD,
-  d(delta_bias) are summed per (channel, chunk) row and reduced after the launch.
+  (``Plan.shuffle``) and runs a (chunk, channel) on two threads with half of the states each
+  (``Plan.split``). These kernels compute the pointwise factors per step and keep no per-thread arrays
+  (nothing in CUDA local memory but the kept starts; ``bench/cuda_resources.py`` checks), and read u, delta,
+  z, dy of any strides: time-major ones (the mixer's) load coalesced. dA, dD, d(delta_bias) are summed per
+  (channel, chunk) row and reduced after the launch.
 Shards and thread blocks hold whole (batch, group) blocks of one chunk, so the dB/dC rows a shard adds into
 (Warp's CPU atomics are plain adds) are its own; on CUDA a block of ``block`` channels of one (batch,
-group) sums its dB/dC with tile reductions before one atomic per state (when the group size allows;
-otherwise channels are numbered batch-fastest, so a warp's 32 threads add into 32 different batch rows).
+group) sums its dB/dC with warp shuffles (``Plan.shuffle``) or tile reductions before one atomic per state
+(when the group size allows; otherwise channels are numbered batch-fastest, so a warp's 32 threads add into 32
+different batch rows).
 
 Layout handed to the kernels: u, delta, z, out and their gradients as flat spans with a (batch, dim, L) strides
 table (contiguous for the sequential schedule); A as (dim,) N-vectors; B, C transposed to (batch, groups, L)
@@ -978,8 +980,10 @@ def _per_step(t: torch.Tensor | None, plan: Plan) -> torch.Tensor | None:
 
 def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, plan: Plan) -> tuple[Any, list[int], list[Any]]:
-    """Kernels, size/flag arguments and input arrays shared by the forward and backward launches."""
+            delta_softplus: bool, plan: Plan
+            ) -> tuple[Any, list[int], list[Any], tuple[torch.Tensor, torch.Tensor]]:
+    """Kernels, size/flag arguments and input arrays shared by the forward and backward launches, and B, C
+    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays)."""
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
@@ -993,10 +997,11 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
-    arrays = [_span(u), _span(delta), _rows(A, ks.vec), _rows(B.transpose(-1, -2).contiguous(), ks.vec),
-              _rows(C.transpose(-1, -2).contiguous(), ks.vec), _flat(zeros if D is None else D),
-              _span(u if z is None else z), _flat(zeros if delta_bias is None else delta_bias)]
-    return ks, sizes, arrays
+    bt, ct = B.transpose(-1, -2).contiguous(), C.transpose(-1, -2).contiguous()
+    arrays = [_span(u), _span(delta), _rows(A, ks.vec), _rows(bt, ks.vec), _rows(ct, ks.vec),
+              _flat(zeros if D is None else D), _span(u if z is None else z),
+              _flat(zeros if delta_bias is None else delta_bias)]
+    return ks, sizes, arrays, (bt, ct)
 
 
 def _carry(ks: Any, u: torch.Tensor, A: torch.Tensor, local: torch.Tensor, dt_sums: torch.Tensor,
@@ -1026,7 +1031,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     plan = plan or Plan.for_device(u.device)
     u, delta, z = (_per_step(t, plan) for t in (u, delta, z))
     nchunks = plan.chunks(length)
-    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+    ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
     out = empty_like_layout(u)
     strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
     last = u.new_zeros(batch, dim, n)
@@ -1062,7 +1067,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     if saved is None:
         saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
     nchunks = plan.chunks(length)
-    ks, sizes, arrays = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+    ks, sizes, arrays, (bt, ct) = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
     du = empty_like_layout(u)
     ddelta = empty_like_layout(delta)
     dz = empty_like_layout(z) if z is not None else u
@@ -1086,7 +1091,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                              _rows(local, ks.vec), _flat(dt_sums), strides], like=u)
         carries = _carry(ks, u, A, local, dt_sums, grad_last, reverse=True)
         if plan.by_state:
-            flat = [_flat(t) for t in (A, B.transpose(-1, -2).contiguous(), C.transpose(-1, -2).contiguous())]
+            flat = [_flat(t) for t in (A, bt, ct)]
             warp_runtime.launch(ks.chunk_backward_states, channels * nchunks,
                                 [*sizes, n, arrays[0], arrays[1], *flat, arrays[5], arrays[6], arrays[7], _flat(saved),
                                  _span(grad_out), _flat(carries), _span(du), _span(ddelta), _span(dz), _flat(dBt),
@@ -1099,10 +1104,9 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                 return _rows(t.reshape(*t.shape[:-1], split, n // split), ks.pvec)
 
             warp_runtime.launch(ks.chunk_backward, channels * nchunks * split,
-                                [*sizes, arrays[0], arrays[1], shares(A), shares(B.transpose(-1, -2).contiguous()),
-                                 shares(C.transpose(-1, -2).contiguous()), *arrays[5:], shares(saved),
-                                 _span(grad_out), shares(carries), *outputs[:3], shares(dBt), shares(dCt),
-                                 *outputs[5:7], shares(dA_rows), *outputs[8:], strides],
+                                [*sizes, arrays[0], arrays[1], shares(A), shares(bt), shares(ct), *arrays[5:],
+                                 shares(saved), _span(grad_out), shares(carries), *outputs[:3], shares(dBt),
+                                 shares(dCt), *outputs[5:7], shares(dA_rows), *outputs[8:], strides],
                                 like=u, block_dim=ks.block_dim or None)
     else:
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
