@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import argparse
 import functools
+import re
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -98,6 +100,27 @@ def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
     return {"forward": fwd, "fwd+bwd": fwd + bwd, "backward": bwd}
 
 
+PLAN_FLAGS = "afsbwpqd"
+
+
+def parse_plan(name: str) -> Any:
+    """A Warp ``Plan`` from its bench name: ``seq`` (one thread per channel) or ``CHUNKxSUB`` (chunk-parallel),
+    then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep the sub-chunk starts, b backward state by
+    state, w dB/dC block sums by warp shuffles, p two threads per (chunk, channel) in the chunk-parallel backward
+    (needs w; q four), d backward keeps the sub-chunk decays; then ``eN``: the forward passes prefetch N steps."""
+    from unilion.kernels.selective_scan import warp as warp_scan
+
+    match = re.fullmatch(rf"(seq|\d+x\d+)([{PLAN_FLAGS}]*)(?:e(\d+))?", name)
+    if match is None:
+        raise ValueError(f"plan name {name!r}: expected seq or CHUNKxSUB, flags from {PLAN_FLAGS!r}, optional eN")
+    spec, flags, prefetch = match.groups()
+    chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
+    return warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
+                          keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
+                          split=4 if "q" in flags else 2 if "p" in flags else 1, keep_decays="d" in flags,
+                          prefetch=int(prefetch or 1))
+
+
 def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"
                     ) -> dict[str, dict[str, Callable[[], None]]]:
     """Kernel-level calls of the Warp scan (float32/float64 only) under explicit schedules."""
@@ -110,15 +133,7 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     calls: dict[str, dict[str, Callable[[], None]]] = {}
     first = None
     for name in plans:
-        spec = name.rstrip("afsbwpqd")  # suffixes: f fast math, a plain atomics for dB/dC (CUDA), s keep sub-chunk
-        flags = name[len(spec):]  # starts, b backward state by state, w block reduction by warp shuffles, p two
-        #                           threads per (chunk, channel) in the chunk-parallel backward (needs w; q four), d
-        #                           backward keeps the sub-chunk decays
-        chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
-        plan = warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
-                              keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
-                              split=4 if "q" in flags else 2 if "p" in flags else 1,
-                              keep_decays="d" in flags)
+        plan = parse_plan(name)
         out, _, saved = warp_scan.forward(*args, True, plan)
         grads = warp_scan.backward(grad, None, *args, saved, plan)
         if first is None:

@@ -12,6 +12,8 @@ import struct
 import tempfile
 from pathlib import Path
 
+from bench_selective_scan import parse_plan
+
 EIATTR_REGCOUNT, EIATTR_FRAME_SIZE = 0x2F, 0x11
 KERNELS = ("forward", "chunk_ends", "carry_states", "chunk_carries", "chunk_backward", "chunk_backward_states",
            "backward")
@@ -47,7 +49,8 @@ def cubin_resources(path: Path) -> dict[str, int]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--plans", nargs="+", default=["32x2"], metavar="CHUNKxSUB[s|b|w|p|q|d]")
+    parser.add_argument("--plans", nargs="+", default=["32x2"], metavar="CHUNKxSUB[flags][eN]",
+                        help="plans named as bench_selective_scan.parse_plan reads them (fast math always on)")
     parser.add_argument("--arch", type=int, default=90)
     parser.add_argument("--n", type=int, default=16, help="state size")
     args = parser.parse_args()
@@ -56,22 +59,17 @@ def main() -> None:
     from unilion.kernels.selective_scan import warp as warp_scan
 
     wp.init()
-    print(f"{'plan':<8}{'kernel':<16}{'registers':>10}{'stack B':>9}")
+    print(f"{'plan':<14}{'kernel':<22}{'registers':>10}{'stack B':>9}")
     for plan in args.plans:
-        spec = plan.rstrip("sbwpqd")  # suffixes: s Plan.keep_starts, b Plan.by_state, w Plan.shuffle,
-        #                            p two threads per (chunk, channel) in chunk_backward (Plan.split 2),
-        #                            d Plan.keep_decays
-        chunk, sub = map(int, spec.split("x"))
-        flags = plan[len(spec):]
-        ks = warp_scan._kernels(args.n, "float32", True, True, True, chunk, sub, True, True, "s" in flags, "b" in flags,
-                               "w" in flags, 4 if "q" in flags else 2 if "p" in flags else 1,
-                               "d" in flags)
+        p = parse_plan(plan)
+        ks = warp_scan._kernels(args.n, "float32", True, True, True, p.chunk, p.sub, True, True, p.keep_starts,
+                                p.by_state, p.shuffle, p.split, p.keep_decays, p.prefetch)
         with tempfile.TemporaryDirectory() as tmp:
             for name in KERNELS:
                 paths = wp.compile_aot_module(getattr(ks, name).module, arch=args.arch, module_dir=f"{tmp}/{name}",
                                               use_ptx=False)
                 found = cubin_resources(Path(paths[0]))
-                print(f"{plan:<8}{name:<16}{found['registers']:>10}{found['stack_bytes']:>9}", flush=True)
+                print(f"{plan:<14}{name:<22}{found['registers']:>10}{found['stack_bytes']:>9}", flush=True)
 
 
 if __name__ == "__main__":

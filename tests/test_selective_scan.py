@@ -124,20 +124,23 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
         assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
 
 
-@pytest.mark.parametrize("chunk,sub,keep_starts,by_state,keep_decays", [
-    (16, 4, False, False, False), (32, 2, False, False, False), (32, 8, False, False, False),
-    (64, 64, False, False, False), (16, 4, True, False, False), (32, 2, True, False, False),
-    (64, 2, True, False, False), (64, 2, True, False, True), (32, 4, False, False, True),
-    (16, 1, False, True, False), (8, 1, False, True, False)])
+@pytest.mark.parametrize("chunk,sub,keep_starts,by_state,keep_decays,prefetch", [
+    (16, 4, False, False, False, 1), (32, 2, False, False, False, 1), (32, 8, False, False, False, 1),
+    (64, 64, False, False, False, 1), (16, 4, True, False, False, 1), (32, 2, True, False, False, 1),
+    (64, 2, True, False, False, 1), (64, 2, True, False, True, 1), (32, 4, False, False, True, 1),
+    (16, 1, False, True, False, 1), (8, 1, False, True, False, 1), (64, 2, True, False, False, 4),
+    (16, 4, False, False, False, 3)])
 @pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
-def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, keep_decays, case):
+def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, keep_decays, prefetch,
+                                                        case):
     """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 64x2 with kept sub-chunk starts
     is the CUDA default, whose shuffles and thread pairs only run on CUDA), run on the CPU."""
     from unilion.kernels.selective_scan import warp
 
-    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, keep_decays=keep_decays)
+    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, keep_decays=keep_decays,
+                     prefetch=prefetch)
     check_plan_against_reference(plan, case, torch.device("cpu"))
 
 
@@ -146,6 +149,8 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
                                      dict(shuffle=True, split=2, keep_starts=True), dict(keep_starts=True),
                                      dict(shuffle=True, split=2, keep_starts=True, keep_decays=True),
                                      dict(shuffle=True, split=4, keep_starts=True, keep_decays=True),
+                                     dict(shuffle=True, split=2, keep_starts=True, prefetch=4),
+                                     dict(shuffle=True, split=2, keep_starts=True, prefetch=3),
                                      dict(chunk=8, sub=1, by_state=True)], ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
@@ -383,3 +388,14 @@ def test_empty_sequence_or_batch(backend, shape):
     assert y.shape == shape and last.shape == (b, d, 3) and not last.any()
     y.sum().backward()
     assert u.grad.shape == shape
+
+
+@pytest.mark.parametrize("options,message", [(dict(chunk=64, sub=3), "multiple of sub"),
+                                             (dict(split=3), "split must be"), (dict(prefetch=0), "prefetch must"),
+                                             (dict(prefetch=17), "prefetch must")], ids=str)
+def test_warp_plan_rejects_bad_schedules(options, message):
+    from unilion.kernels.selective_scan import warp
+
+    options = {"chunk": 64, "sub": 2, **options}
+    with pytest.raises(ValueError, match=message):
+        warp.Plan(True, options.pop("chunk"), options.pop("sub"), **options)

@@ -77,12 +77,17 @@ class Plan:
     #                            twice (untimed)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1, 2 or
     #                 4 <= N where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
+    prefetch: int = 1  # chunk-parallel forward passes (chunk_ends, forward, chunk_carries): per-step inputs of
+    #                    ``prefetch`` steps are loaded (and their pointwise factors computed) before those steps'
+    #                    recurrence runs, so their load latencies overlap (1: step by step)
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
             raise ValueError(f"plan: chunk ({self.chunk}) must be a positive multiple of sub ({self.sub})")
         if self.split not in (1, 2, 4):
             raise ValueError(f"plan: split must be 1, 2 or 4, got {self.split}")
+        if not 1 <= self.prefetch <= 16:
+            raise ValueError(f"plan: prefetch must be in [1, 16], got {self.prefetch}")
 
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
@@ -110,7 +115,8 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = False, split: int = 1, keep_decays: bool = False) -> types.SimpleNamespace:
+             shuffle: bool = False, split: int = 1, keep_decays: bool = False, prefetch: int = 1
+             ) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -118,7 +124,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
     block reduction; ``keep_decays`` whether it keeps a sub-chunk's decays from the recompute for the reverse
-    steps)."""
+    steps; ``prefetch`` steps whose inputs the chunk-parallel forward passes load at a time)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -132,6 +138,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     psub_rows = sub_rows if split == 1 else wp.types.matrix(shape=(sub, pn), dtype=scalar)
     sub_steps = wp.types.vector(length=sub, dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
+    pre_steps = wp.types.vector(length=prefetch, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
     # by_state unrolls a chunk's steps (its per-step rows then live in registers)
     options = {"enable_backward": False, "max_unroll": max(16, n, chunk if by_state else 0)}
@@ -434,6 +441,27 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 states[row * nchunks + k] = h
             t0 = k * CHUNK
             t1 = wp.min(t0 + CHUNK, length)
+            if wp.static(chunk_parallel and prefetch > 1):
+                t = t0
+                while t < t1:
+                    pdts = pre_steps()
+                    pus = pre_steps()
+                    pgates = pre_steps()
+                    for j in range(prefetch):  # unrolled: loads and pointwise factors first, then the steps
+                        tj = wp.min(t + j, t1 - 1)
+                        pdts[j] = step_dt(delta, pdelta, tj, db, use_softplus)
+                        pus[j] = u[ix(pu, tj)]
+                        if wp.static(gated):
+                            pgates[j] = silu1(z[ix(pz, tj)])
+                    for j in range(prefetch):
+                        if t + j < t1:
+                            h = wp.cw_mul(vexp(pdts[j] * a), h) + (pdts[j] * pus[j]) * Bt[bc + t + j]
+                            y = wp.dot(Ct[bc + t + j], h) + dd * pus[j]
+                            if wp.static(gated):
+                                y = y * pgates[j]
+                            out[ix(pout, t + j)] = y
+                    t += prefetch
+                continue
             dts = chunk_steps()
             if wp.static(not chunk_parallel):
                 dts = load_chunk(delta, pdelta, t0, t1, db)
@@ -480,10 +508,25 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         db = bias[item[1]]
         h = vec()
         total = zero
-        for t in range(t0, t1):
-            dt = step_dt(delta, pdelta, t, db, use_softplus)
-            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
-            total += dt
+        if wp.static(prefetch > 1):
+            t = t0
+            while t < t1:
+                dts = pre_steps()
+                us = pre_steps()
+                for j in range(prefetch):  # unrolled: the loads first (clamped at the chunk's end), then the steps
+                    tj = wp.min(t + j, t1 - 1)
+                    dts[j] = step_dt(delta, pdelta, tj, db, use_softplus)
+                    us[j] = u[ix(pu, tj)]
+                for j in range(prefetch):
+                    if t + j < t1:
+                        h = wp.cw_mul(vexp(dts[j] * a), h) + (dts[j] * us[j]) * Bt[bc + t + j]
+                        total += dts[j]
+                t += prefetch
+        else:
+            for t in range(t0, t1):
+                dt = step_dt(delta, pdelta, t, db, use_softplus)
+                h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
+                total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
 
@@ -532,15 +575,32 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         db = bias[item[1]]
         carry = vec()
         total = zero
-        for tr in range(t0, t1):
-            t = t1 - 1 - (tr - t0)
-            dy = dout[ix(pdout, t)]
-            if wp.static(gated):
-                zt = z[ix(pz, t)]
-                dy = dy * silu1(zt)
-            dt = step_dt(delta, pdelta, t, db, use_softplus)
-            carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
-            total += dt
+        if wp.static(prefetch > 1):
+            te = t1  # the steps before te remain, walked backwards
+            while te > t0:
+                dts = pre_steps()
+                dys = pre_steps()
+                for j in range(prefetch):
+                    tj = wp.max(te - 1 - j, t0)
+                    dys[j] = dout[ix(pdout, tj)]
+                    if wp.static(gated):
+                        dys[j] = dys[j] * silu1(z[ix(pz, tj)])
+                    dts[j] = step_dt(delta, pdelta, tj, db, use_softplus)
+                for j in range(prefetch):
+                    if te - 1 - j >= t0:
+                        carry = wp.cw_mul(vexp(dts[j] * a), carry + dys[j] * Ct[bc + te - 1 - j])
+                        total += dts[j]
+                te -= prefetch
+        else:
+            for tr in range(t0, t1):
+                t = t1 - 1 - (tr - t0)
+                dy = dout[ix(pdout, t)]
+                if wp.static(gated):
+                    zt = z[ix(pz, t)]
+                    dy = dy * silu1(zt)
+                dt = step_dt(delta, pdelta, t, db, use_softplus)
+                carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
+                total += dt
         carries[row * nchunks + item[2]] = carry
         dt_sums[row * nchunks + item[2]] = total
 
@@ -993,7 +1053,8 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     split = plan.split if plan.parallel and shuffled and n >= plan.split else 1
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
-                  plan.parallel and plan.by_state, plan.shuffle, split, plan.parallel and plan.keep_decays)
+                  plan.parallel and plan.by_state, plan.shuffle, split, plan.parallel and plan.keep_decays,
+                  plan.prefetch if plan.parallel else 1)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
