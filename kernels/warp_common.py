@@ -171,14 +171,14 @@ def launch(kernel: Any, dim: int, inputs: list[Any], like: torch.Tensor) -> None
     warp_runtime.launch(kernel, dim, inputs, like)
 
 
-def exclusive_scan(values: torch.Tensor) -> tuple[torch.Tensor, int]:
-    """Exclusive prefix sum of int32 ``values`` (Warp's scan) and the total."""
+def exclusive_scan(values: torch.Tensor, total: bool = True) -> tuple[torch.Tensor, int | None]:
+    """Exclusive prefix sum of int32 ``values`` (Warp's scan) and the total (a host sync; None when not asked)."""
     out = torch.empty_like(values)
     if values.shape[0] == 0:
         return out, 0
     with warp_runtime.on_stream(values):
         wp.utils.array_scan(arr(values), arr(out), inclusive=False)
-    return out, int((out[-1] + values[-1]).item())
+    return out, int((out[-1] + values[-1]).item()) if total else None
 
 
 def arr(tensor: torch.Tensor, dtype: Any = None) -> Any:

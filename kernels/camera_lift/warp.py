@@ -375,8 +375,8 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     out = torch.empty((m, channels), dtype=rows.dtype, device=device)
     if channels and m:
         # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels
-        starts, total = wc.exclusive_scan(counts)
-        order = torch.empty(total, dtype=torch.int32, device=device)
+        starts, _ = wc.exclusive_scan(counts, total=False)  # no sync: the valid candidates fit in keys' length
+        order = torch.empty(keys.shape[0], dtype=torch.int32, device=device)
         filled = torch.zeros(m, dtype=torch.int32, device=device)
         wc.launch(group_by_voxel, keys.shape[0],
                   [wc.karg(inverse), wc.karg(starts), wc.karg(filled), wc.karg(order)], rows)
