@@ -133,6 +133,15 @@ def test_matches_reference(backend, device, case, dtype):
         assert not got_dp.any()
 
 
+@pytest.mark.parametrize("case", ["two-samples", "sharded"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_warp_atomic_sums_match_reference(monkeypatch, case, dtype):
+    """The CUDA way of summing candidates into voxels (atomic scatter into zeroed rows), run on the CPU."""
+    import unilion.kernels.camera_lift.warp as warp_lift
+    monkeypatch.setattr(warp_lift, "ATOMIC_SUMS", {"cpu", "cuda"})
+    test_matches_reference("warp", torch.device("cpu"), case, dtype)
+
+
 def test_top_k_tie_rule():
     # ties go to the lower bin: with every probability equal, K = 2 keeps bins 0 and 1
     cam2ego, intrinsics = surround_cameras(1, 1, 1, 1)
