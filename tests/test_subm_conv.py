@@ -100,17 +100,19 @@ def test_half_dtypes(backend, device, dtype):
     torch.testing.assert_close(out.double().cpu(), want, rtol=2e-2, atol=2e-2)
 
 
+@pytest.mark.parametrize("channels", [(6, 3), (16, 8)], ids=str)  # (16, 8): rows of whole 16-byte vectors
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
-def test_drivers_with_every_row_kernel(dtype):
+def test_drivers_with_every_row_kernel(dtype, channels):
     """The fast drivers on the CPU, with small tiles and blocks, and the CUDA driver with every backend's row
     kernels (Warp's and Taichi's run on the CPU too)."""
     from unilion.kernels.subm_conv import taichi as taichi_backend
     from unilion.kernels.subm_conv import warp as warp_backend
 
-    coords, x, w, b = make_case(500, c_in=6, c_out=3, seed=11, dtype=torch.float32)
+    c_in, c_out = channels
+    coords, x, w, b = make_case(500, c_in=c_in, c_out=c_out, seed=11, dtype=torch.float32)
     kmap = sc.build_kernel_map(coords, SHAPE)
-    flat = w.reshape(27, 6, 3)
-    g = torch.randn(x.shape[0], 3)
+    flat = w.reshape(27, c_in, c_out)
+    g = torch.randn(x.shape[0], c_out)
     xd, fd, bd, gd = x.to(dtype), flat.to(dtype), b.to(dtype), g.to(dtype)
     # The float32 reference of the rounded inputs; half types then differ by their GEMM outputs' rounding.
     want = reference.forward(xd.float(), fd.float(), bd.float(), kmap.rulebook)

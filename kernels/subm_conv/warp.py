@@ -178,18 +178,34 @@ def sum_pair_rows(product: wp.array2d(dtype=Any), row_start: wp.array(dtype=wp.i
         out[n, c] = total
 
 
+def _words(tensor: torch.Tensor) -> tuple[Any, int]:
+    """A contiguous [R, C] tensor of any dtype as a Warp [R, w] array of 16-byte words (int32 4-vectors), and w;
+    or as itself (one element a word) where its rows are not whole words."""
+    rows, channels = tensor.shape
+    row_bytes = channels * tensor.element_size()
+    if row_bytes % 16 or row_bytes == 0:
+        return wc.arr(tensor), channels
+    return wc.arr(tensor.view(torch.int32).view(rows, row_bytes // 16, 4), wp.types.vector(4, wp.int32)), row_bytes // 16
+
+
 def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
-    """out[i] = src[index[i]]: src [M, C], index int64 [m], out [m, C] (contiguous)."""
-    lanes = wc.channel_lanes(src, src.shape[1])
-    wc.launch(gather_rows, (index.shape[0], lanes), [wc.arr(src), wc.arr(index), lanes, wc.arr(out)], src)
+    """out[i] = src[index[i]]: src [M, C], index int64 [m], out [m, C] (contiguous); rows copied as 16-byte words."""
+    src_words, words = _words(src)
+    lanes = wc.channel_lanes(src, words)
+    wc.launch(gather_rows, (index.shape[0], lanes), [src_words, wc.arr(index), lanes, _words(out)[0]], src)
 
 
 def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
-    """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C]."""
-    lanes = wc.channel_lanes(out, out.shape[1])
+    """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C] (as 16-byte vectors where
+    both are float32 / float64 rows of whole vectors)."""
     row_start, rows = reference.output_pairs(rulebook)
+    out_rows, product_rows, width = wc.arr(out), wc.arr(product), 1
+    if out.dtype == product.dtype:
+        out_rows, width = wc.row_vectors(out)
+        product_rows = wc.row_vectors(product)[0]
+    lanes = wc.channel_lanes(out, out.shape[1] // width)
     wc.launch(sum_pair_rows, (out.shape[0], lanes),
-              [wc.arr(product), wc.arr(row_start), wc.arr(rows), lanes, wc.arr(out)], out)
+              [product_rows, wc.arr(row_start), wc.arr(rows), lanes, out_rows], out)
 
 
 # The CPU driver's schedule ----------------------------------------------------------------------------------
