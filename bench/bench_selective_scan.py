@@ -107,7 +107,7 @@ def parse_plan(name: str) -> Any:
     """A Warp ``Plan`` from its bench name: ``seq`` (one thread per channel) or ``CHUNKxSUB`` (chunk-parallel),
     then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep the sub-chunk starts, b backward state by
     state, w dB/dC block sums by warp shuffles, p two threads per (chunk, channel) in the chunk-parallel backward
-    (needs w; q four), d backward keeps the sub-chunk decays; then ``eN``: the forward passes prefetch N steps."""
+    (needs w; q four), d backward keeps the sub-chunk decays; then ``eN``: the forward's output pass loads N steps ahead (``Plan.prefetch``)."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
     match = re.fullmatch(rf"(seq|\d+x\d+)([{PLAN_FLAGS}]*)(?:e(\d+))?", name)

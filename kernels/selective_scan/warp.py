@@ -22,10 +22,11 @@ Two schedules (``Plan``):
   steps at a time held in registers, and runs the reverse recurrence. The CUDA default keeps the sub-chunk
   starts of that recompute (``Plan.keep_starts``), sums dB/dC over a warp's channels with shuffles
   (``Plan.shuffle``) and runs a (chunk, channel) on two threads with half of the states each
-  (``Plan.split``). These kernels compute the pointwise factors per step and keep no per-thread arrays
-  (nothing in CUDA local memory but the kept starts; ``bench/cuda_resources.py`` checks), and read u, delta,
-  z, dy of any strides: time-major ones (the mixer's) load coalesced. dA, dD, d(delta_bias) are summed per
-  (channel, chunk) row and reduced after the launch.
+  (``Plan.split``); its forward's output pass loads 8 steps' inputs ahead (``Plan.prefetch``). These
+  kernels compute the pointwise factors per step and keep no per-thread arrays (nothing in CUDA local memory
+  but the kept starts; ``bench/cuda_resources.py`` checks), and read u, delta, z, dy of any strides:
+  time-major ones (the mixer's) load coalesced. dA, dD, d(delta_bias) are summed per (channel, chunk) row
+  and reduced after the launch.
 Shards and thread blocks hold whole (batch, group) blocks of one chunk, so the dB/dC rows a shard adds into
 (Warp's CPU atomics are plain adds) are its own; on CUDA a block of ``block`` channels of one (batch,
 group) sums its dB/dC with warp shuffles (``Plan.shuffle``) or tile reductions before one atomic per state
@@ -52,6 +53,7 @@ CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHU
 SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time (one sub-chunk per chunk)
 CHUNK_CUDA = 64      # CUDA: 64x2 (kept starts, shuffles, split) beat 32x2 by 3 % fwd+bwd on an H100 (bench/RESULTS.md)
 SUB_CUDA = 2         # CUDA: a sub-chunk's states stay in registers (4 spills to local memory: bench/cuda_resources.py)
+PREFETCH_CUDA = 8    # CUDA forward: steps whose inputs the output pass loads ahead (Plan.prefetch; bench/RESULTS.md)
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 # Rows of the strides table a launch gets: (batch, dim, L) element strides of each per-step array.
 U, DELTA, Z, OUT, DOUT, DU, DDELTA, DZ = range(8)
@@ -77,9 +79,10 @@ class Plan:
     #                            twice (untimed)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1, 2 or
     #                 4 <= N where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
-    prefetch: int = 1  # chunk-parallel forward passes (chunk_ends, forward, chunk_carries): per-step inputs of
-    #                    ``prefetch`` steps are loaded (and their pointwise factors computed) before those steps'
-    #                    recurrence runs, so their load latencies overlap (1: step by step)
+    prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
+    #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
+    #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
+    #                    same in chunk_ends / chunk_carries made them slower (0.46 -> 0.61, 0.56 -> 0.83 ms)
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.sub < 1 or self.chunk % self.sub:
@@ -96,7 +99,7 @@ class Plan:
         # starts, warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100
         if device.type != "cuda":
             return Plan(False, CHUNK, SUB_CPU)
-        return Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2)
+        return Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2, prefetch=PREFETCH_CUDA)
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
@@ -124,7 +127,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
     block reduction; ``keep_decays`` whether it keeps a sub-chunk's decays from the recompute for the reverse
-    steps; ``prefetch`` steps whose inputs the chunk-parallel forward passes load at a time)."""
+    steps; ``prefetch`` steps whose inputs the chunk-parallel forward's output pass loads at a time)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -508,25 +511,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         db = bias[item[1]]
         h = vec()
         total = zero
-        if wp.static(prefetch > 1):
-            t = t0
-            while t < t1:
-                dts = pre_steps()
-                us = pre_steps()
-                for j in range(prefetch):  # unrolled: the loads first (clamped at the chunk's end), then the steps
-                    tj = wp.min(t + j, t1 - 1)
-                    dts[j] = step_dt(delta, pdelta, tj, db, use_softplus)
-                    us[j] = u[ix(pu, tj)]
-                for j in range(prefetch):
-                    if t + j < t1:
-                        h = wp.cw_mul(vexp(dts[j] * a), h) + (dts[j] * us[j]) * Bt[bc + t + j]
-                        total += dts[j]
-                t += prefetch
-        else:
-            for t in range(t0, t1):
-                dt = step_dt(delta, pdelta, t, db, use_softplus)
-                h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
-                total += dt
+        for t in range(t0, t1):
+            dt = step_dt(delta, pdelta, t, db, use_softplus)
+            h = wp.cw_mul(vexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t]
+            total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
 
@@ -575,32 +563,15 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         db = bias[item[1]]
         carry = vec()
         total = zero
-        if wp.static(prefetch > 1):
-            te = t1  # the steps before te remain, walked backwards
-            while te > t0:
-                dts = pre_steps()
-                dys = pre_steps()
-                for j in range(prefetch):
-                    tj = wp.max(te - 1 - j, t0)
-                    dys[j] = dout[ix(pdout, tj)]
-                    if wp.static(gated):
-                        dys[j] = dys[j] * silu1(z[ix(pz, tj)])
-                    dts[j] = step_dt(delta, pdelta, tj, db, use_softplus)
-                for j in range(prefetch):
-                    if te - 1 - j >= t0:
-                        carry = wp.cw_mul(vexp(dts[j] * a), carry + dys[j] * Ct[bc + te - 1 - j])
-                        total += dts[j]
-                te -= prefetch
-        else:
-            for tr in range(t0, t1):
-                t = t1 - 1 - (tr - t0)
-                dy = dout[ix(pdout, t)]
-                if wp.static(gated):
-                    zt = z[ix(pz, t)]
-                    dy = dy * silu1(zt)
-                dt = step_dt(delta, pdelta, t, db, use_softplus)
-                carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
-                total += dt
+        for tr in range(t0, t1):
+            t = t1 - 1 - (tr - t0)
+            dy = dout[ix(pdout, t)]
+            if wp.static(gated):
+                zt = z[ix(pz, t)]
+                dy = dy * silu1(zt)
+            dt = step_dt(delta, pdelta, t, db, use_softplus)
+            carry = wp.cw_mul(vexp(dt * a), carry + dy * Ct[bc + t])
+            total += dt
         carries[row * nchunks + item[2]] = carry
         dt_sums[row * nchunks + item[2]] = total
 
