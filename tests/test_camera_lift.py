@@ -135,10 +135,10 @@ def test_matches_reference(backend, device, case, dtype):
 
 @pytest.mark.parametrize("case", ["two-samples", "sharded"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_warp_atomic_sums_match_reference(monkeypatch, case, dtype):
-    """The CUDA way of summing candidates into voxels (atomic scatter into zeroed rows), run on the CPU."""
+def test_warp_sorted_grouping_matches_reference(monkeypatch, case, dtype):
+    """The CUDA way of grouping candidates by voxel (a stable sort), run on the CPU."""
     import unilion.kernels.camera_lift.warp as warp_lift
-    monkeypatch.setattr(warp_lift, "ATOMIC_SUMS", {"cpu", "cuda"})
+    monkeypatch.setattr(warp_lift, "SORTED_GROUPING", {"cpu", "cuda"})
     test_matches_reference("warp", torch.device("cpu"), case, dtype)
 
 

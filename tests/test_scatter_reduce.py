@@ -84,3 +84,22 @@ def test_bad_input(backend, call, error, match):
     src, index = make(10, 4, 2, seed=0, skip=False)
     with ua.use_backend(backend), pytest.raises(error, match=match):
         call(src, index)
+
+
+@pytest.mark.parametrize("reduce", ["sum", "mean"])
+@pytest.mark.parametrize("shape", [(0, 4, 3), (1, 1, 1), (200, 13, 5), (3000, 700, 16), (50, 0, 2), (40, 8, 0)])
+def test_warp_sorted_sums_are_the_one_thread_sums(monkeypatch, device, reduce, shape):
+    """The deterministic sums (rows gathered per segment in a stable sort: the CUDA path, forced here on every
+    device) equal the reference, and on the CPU equal its one-thread atomic adds bit for bit (same order)."""
+    import unilion.kernels.scatter_reduce.warp as warp_reduce
+
+    rows, segments, channels = shape
+    src, index = make(rows, segments, channels, seed=rows + 1, dtype=torch.float32, device=device)
+    plain = ua.scatter_reduce(src.cpu(), index.cpu(), segments, reduce, backend="warp")
+    monkeypatch.setattr(warp_reduce, "SORTED_SUMS", {"cpu", "cuda"})
+    got = ua.scatter_reduce(src, index, segments, reduce, backend="warp")
+    again = ua.scatter_reduce(src, index, segments, reduce, backend="warp")
+    ref = ua.scatter_reduce(src.cpu(), index.cpu(), segments, reduce, backend="reference")
+    torch.testing.assert_close(got.cpu(), ref, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got, again)
+    assert torch.equal(got.cpu(), plain)

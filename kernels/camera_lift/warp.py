@@ -5,23 +5,20 @@ CUDA) keeps each pixel's K most probable bins in one pass over the D bins, read 
 (D, H*W) layout, unprojects them and writes each candidate's voxel key (-1 outside), kept bin and weight.
 The top-k of float32 probabilities runs on packed keys (probability bits and bin in one exact float64)
 through a max / min insertion over lane vectors, which the CPU vectorises; float64 keeps an insertion
-list. The foundation's unique merges the keys. On the CPU a counting sort groups the candidates by voxel and
-one thread per voxel sums weight * feature rows (a gather: no float atomics, each output row
-written once); on CUDA each candidate adds its row into its voxel's with atomics (two launches and a
-scan fewer). Backward: one kernel per pixel gathers its candidates' voxel gradients into the feature row
-and the probability gradients. Rows move as 16-byte (CUDA) or 32-byte (CPU) vectors.
+list. The foundation's unique merges the keys; the candidates are grouped by voxel in candidate order (a
+counting sort on the CPU's one thread, a stable sort on CUDA) and one thread per voxel sums weight * feature
+rows (a gather: no float atomics, each output row written once, the same sums on every run). Backward: one
+kernel per pixel gathers its candidates' voxel gradients into the feature row and the probability gradients. Rows move as 16-byte (CUDA) or 32-byte (CPU) vectors.
 
 The geometry kernels are compiled without floating-point contraction (``fuse_fp`` off), so they round
 exactly as the reference does, on CPU and CUDA alike. On the CPU the per-pixel and per-voxel kernels run
 in concurrent shards (Warp runs one CPU launch on one thread); the sums then follow candidate order, so
-CPU results do not depend on the shard count. On CUDA a voxel sums its candidates in atomic
-order: features agree with the reference to rounding, not bit for bit.
+CPU results do not depend on the shard count; CUDA sums in the same order.
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
 import concurrent.futures
 import functools
-import types
 from typing import Any
 
 import torch
@@ -210,7 +207,7 @@ def _candidates_kernel(k: int, scalar_name: str, lanes: int, packed: bool) -> An
 
 @functools.cache
 def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
-    """The (sum_candidates, scatter_candidates, backward) row kernels for rows of ``width``-vectors of ``scalar_name`` and k candidates a pixel."""
+    """(sum, backward) row kernels for rows of ``width``-vectors of ``scalar_name`` and k candidates a pixel."""
     scalar = getattr(wp, scalar_name)
     row_t = wp.types.vector(length=width, dtype=scalar)
     voxels_t = wp.types.vector(length=k, dtype=wp.int32)
@@ -244,21 +241,6 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
                 out[m, c] = out[m, c] + rows[r, c] * w
                 c += lanes
             i += 1
-
-    @wp.kernel(module="unique", module_options=options)
-    def scatter_candidates(inverse: wp.array(dtype=wp.int64), rows: wp.array2d(dtype=row_t),
-                           weights: wp.array(dtype=scalar), lanes: int, out: wp.array2d(dtype=row_t)):
-        # CUDA: one thread per (candidate, lane) adds weight * its feature row into its voxel's zeroed row
-        # (atomics: no grouping of the candidates by voxel, two launches and a scan fewer than the gather)
-        q, lane = wp.tid()
-        v = inverse[q]
-        if v >= wp.int64(0):
-            r = q // k
-            w = weights[q]
-            c = lane
-            while c < rows.shape[1]:
-                wp.atomic_add(out, wp.int32(v), c, rows[r, c] * w)
-                c += lanes
 
     @wp.kernel(module="unique", module_options=options)
     def backward(offset: int, grad_out: wp.array2d(dtype=row_t), rows: wp.array2d(dtype=row_t),
@@ -295,12 +277,12 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
                 if voxel[j] >= 0:
                     wp.atomic_add(grad_probs, (bn * depth_bins + bins[t * k + j]) * hw + pix, dots[j])
 
-    return types.SimpleNamespace(sum_candidates=sum_candidates, scatter_candidates=scatter_candidates,
-                                 backward=backward)
+    return sum_candidates, backward
 
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
-ATOMIC_SUMS = {"cuda"}  # device types whose lift sums candidates by atomic scatter (the CPU's are plain adds)
+SORTED_GROUPING = {"cuda"}  # device types that group candidates by voxel with a stable sort (deterministic), not
+#                            group_by_voxel's atomics (in candidate order on the CPU's one thread only)
 
 
 def _shards(like: torch.Tensor, work: int, grain: int) -> int:
@@ -391,25 +373,22 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     m = unique.shape[0]
     coords = torch.empty((m, 4), dtype=torch.int32, device=device)
     wc.launch(wc.decode_keys, m, [wc.karg(unique), shape_xyz, wc.karg(coords)], rows)
-    atomic = device.type in ATOMIC_SUMS
-    out = (torch.zeros if atomic else torch.empty)((m, channels), dtype=rows.dtype, device=device)
+    out = torch.empty((m, channels), dtype=rows.dtype, device=device)
     if channels and m:
+        # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels
+        starts, _ = wc.exclusive_scan(counts, total=False)  # no sync: the valid candidates fit in keys' length
+        if device.type in SORTED_GROUPING:  # valid candidates first, by voxel, in candidate order
+            order = torch.sort(torch.where(inverse >= 0, inverse, m), stable=True)[1].to(torch.int32)
+        else:
+            order = torch.empty(keys.shape[0], dtype=torch.int32, device=device)
+            filled = torch.zeros(m, dtype=torch.int32, device=device)
+            wc.launch(group_by_voxel, keys.shape[0],
+                      [wc.karg(inverse), wc.karg(starts), wc.karg(filled), wc.karg(order)], rows)
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
-        row_kernels = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
-        if atomic:
-            wc.launch(row_kernels.scatter_candidates, (keys.shape[0], lanes),
-                      [wc.karg(inverse), row_vectors, wc.karg(weights), lanes, _rows(out)[0]], rows)
-            return coords, out, inverse, bins, weights
-        # CPU: gather, not scatter: each voxel row is written once, by one thread, so the shards split the voxels
-        starts, _ = wc.exclusive_scan(counts, total=False)  # no sync: the valid candidates fit in keys' length
-        order = torch.empty(keys.shape[0], dtype=torch.int32, device=device)
-        filled = torch.zeros(m, dtype=torch.int32, device=device)
-        wc.launch(group_by_voxel, keys.shape[0],
-                  [wc.karg(inverse), wc.karg(starts), wc.karg(filled), wc.karg(order)], rows)
-        _launch_pixels(row_kernels.sum_candidates, m, lanes, [wc.karg(order), wc.karg(starts), wc.karg(counts),
-                                                              row_vectors, wc.karg(weights), lanes, _rows(out)[0]],
-                       rows)
+        summed, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+        _launch_pixels(summed, m, lanes, [wc.karg(order), wc.karg(starts), wc.karg(counts), row_vectors,
+                                          wc.karg(weights), lanes, _rows(out)[0]], rows)
     return coords, out, inverse, bins, weights
 
 
@@ -425,7 +404,8 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
         return grad_rows, grad_probs
     row_vectors, width_v = _rows(rows)
     lanes = wc.channel_lanes(rows, channels // width_v)
-    _launch_pixels(_row_kernels(_scalar_name(rows.dtype), width_v, grid.k).backward, pixels, lanes,
+    _, backward = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+    _launch_pixels(backward, pixels, lanes,
                    [_rows(grad_out)[0], row_vectors, wc.karg(inverse), wc.karg(bins), wc.karg(weights), lanes,
                     probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),
                     _rows(grad_rows if need_rows else rows[:0])[0],

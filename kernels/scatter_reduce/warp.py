@@ -1,8 +1,9 @@
 """Warp segment reductions and row gathers (float32 and float64).
 
 Row kernels launch as (rows, lanes): lane t handles channels t, t + lanes, ... (see
-``warp_common.channel_lanes``). Conventions as in the reference: negative index rows are skipped, empty
-segments give 0, max's argmax is the lowest row attaining the maximum.
+``warp_common.channel_lanes``). Sums on CUDA gather each segment's rows in row order (deterministic); on
+the CPU (one thread) atomic adds run in that order anyway. Conventions as in the reference: negative index
+rows are skipped, empty segments give 0, max's argmax is the lowest row attaining the maximum.
 """
 
 from __future__ import annotations
@@ -25,6 +26,21 @@ def add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes:
         s = wp.int32(seg)
         for c in range(lane, src.shape[1], lanes):
             wp.atomic_add(out, s, c, src[row, c])
+
+
+@wp.kernel
+def sum_sorted_rows(src: wp.array2d(dtype=Any), order: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.int64),
+                    lanes: int, out: wp.array2d(dtype=Any)):
+    """Segment s adds its rows order[starts[s]:starts[s + 1]] (ascending) into its zeroed row: no atomics, the
+    same order on every run (and as the CPU's one-thread atomics)."""
+    seg, lane = wp.tid()
+    first = wp.int32(starts[seg])
+    last = wp.int32(starts[seg + 1])
+    for c in range(lane, out.shape[1], lanes):
+        total = out[seg, c]
+        for i in range(first, last):
+            total = total + src[wp.int32(order[i]), c]
+        out[seg, c] = total
 
 
 @wp.kernel
@@ -99,6 +115,19 @@ def scatter_to_argmax_kernel(grad_out: wp.array2d(dtype=Any), argmax: wp.array2d
             grad_src[wp.int32(row), c] = grad_out[seg, c]
 
 
+SORTED_SUMS = {"cuda"}  # device types whose sums go through a stable sort by segment: deterministic, where float
+#                        atomics from many threads add in a different order each run (the CPU's one thread does not)
+
+
+def _segment_order(index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows grouped by segment, ascending within each (a stable sort; skipped rows last): (order int64 [P],
+    starts int64 [M + 1], segment s holding order[starts[s]:starts[s + 1]])."""
+    keys = torch.where(index >= 0, index, num_segments)
+    sorted_keys, order = torch.sort(keys, stable=True)
+    starts = torch.searchsorted(sorted_keys, torch.arange(num_segments + 1, device=index.device))
+    return order, starts
+
+
 def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, reduce: str
                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """src float [P, C], index int64 [P] in [-1, M) -> (out [M, C], aux); see the reference."""
@@ -111,8 +140,13 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
         if go:
             src_vectors, width = wc.row_vectors(src)
             vector_lanes = wc.channel_lanes(src, channels // width)
-            wc.launch(add_rows, (rows, vector_lanes), [src_vectors, a_index, vector_lanes, wc.row_vectors(out)[0]],
-                      src)
+            out_vectors = wc.row_vectors(out)[0]
+            if src.device.type in SORTED_SUMS:
+                order, starts = _segment_order(index, num_segments)
+                wc.launch(sum_sorted_rows, (num_segments, vector_lanes),
+                          [src_vectors, wc.arr(order), wc.arr(starts), vector_lanes, out_vectors], src)
+            else:
+                wc.launch(add_rows, (rows, vector_lanes), [src_vectors, a_index, vector_lanes, out_vectors], src)
         if reduce == "sum":
             return out, None
         counts = torch.zeros(num_segments, dtype=src.dtype, device=src.device)
