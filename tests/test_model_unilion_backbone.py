@@ -5,7 +5,9 @@ configs (``paper_lc``: ResNet-50 at 256x704, ``paper_lct``: Swin-T at 384x1056) 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
 from typing import NamedTuple
 
 import pytest
@@ -19,6 +21,7 @@ from unilion.data.world import ProceduralDataset, SceneConfig
 from unilion.data.world.camera import CameraConfig
 from unilion.data.world.lidar import LidarConfig
 from unilion.model.config import load_config
+from unilion.model.drop_path import DropPath
 from unilion.model.unilion_backbone import INPUT_SETS, UniLIONBackbone, normalize_inputs
 
 MODULES = ("lidar", "camera", "temporal", "backbone3d", "bev")
@@ -73,6 +76,43 @@ def model(setting: Setting) -> UniLIONBackbone:
     return build(setting)
 
 
+@pytest.fixture(autouse=True)
+def release_cuda_memory():
+    """After each test, hand the CUDA memory a paper-config test held back to the driver (Warp allocates its
+    own, outside PyTorch's cache)."""
+    yield
+    if torch.cuda.is_available():
+        gc.collect()
+        torch.cuda.empty_cache()
+
+
+def input_sets(model: UniLIONBackbone) -> list[str]:
+    """The input sets the model's config has branches for (paper_lc: no temporal memory)."""
+    return [s for s in INPUT_SETS if ("C" not in s or model.camera is not None)
+            and ("T" not in s or model.temporal is not None)]
+
+
+def voxel_centres(model: UniLIONBackbone, coords: torch.Tensor) -> torch.Tensor:
+    """float64 [N, 3] (x, y, z) centres in metres of int coords [N, 4] (b, z, y, x) on the model's grid."""
+    grid = model.config.grid
+    low = torch.tensor(grid.point_range[:3], dtype=torch.float64, device=coords.device)
+    size = torch.tensor(grid.voxel_size, dtype=torch.float64, device=coords.device)
+    return (coords[:, [3, 2, 1]].to(torch.float64) + 0.5) * size + low
+
+
+@contextlib.contextmanager
+def without_drop_path(model: UniLIONBackbone):
+    """Stochastic depth off: with one sample, a dropped residual branch leaves its layer without gradients."""
+    paths = [(m, m.p) for m in model.modules() if isinstance(m, DropPath)]
+    for m, _ in paths:
+        m.p = 0.0
+    try:
+        yield
+    finally:
+        for m, p in paths:
+            m.p = p
+
+
 @pytest.fixture(scope="module")
 def items(setting: Setting) -> dict[str, list[DatasetItem]]:
     """Dataset items (test-time augmentation: images resized / cropped to the setting's size) of two scenes."""
@@ -102,26 +142,33 @@ def without_points(item: DatasetItem) -> DatasetItem:
 
 def grads_by_module(model: UniLIONBackbone) -> dict[str, str]:
     """Per top-level module: "none" (no parameter got a gradient), "zero" (all got zeros), "all" (every parameter
-    got a non-zero gradient) or "partial"."""
+    got a non-zero gradient), "partial", or "absent" (a branch the config does not have)."""
     out = {}
     for name in MODULES:
-        states = {"none" if p.grad is None else "zero" if not p.grad.any() else "all"
-                  for p in getattr(model, name).parameters()}
+        module = getattr(model, name)
+        if module is None:
+            out[name] = "absent"
+            continue
+        states = {"none" if p.grad is None else "zero" if not p.grad.any() else "all" for p in module.parameters()}
         out[name] = states.pop() if len(states) == 1 else "partial"
     return out
 
 
 def test_input_sets_forward_backward_with_shared_weights(setting, model, items):
-    """One model runs L, LT, LC, LCT; every module that takes part gets a gradient in every parameter; the
-    camera encoder gets none without C and the temporal Linear none without T (zero on a frame without memory)."""
+    """One model runs L, LT, LC, LCT (those its config has); every module that takes part gets a gradient in every
+    parameter (stochastic depth off); the camera encoder gets none without C and the temporal Linear none without
+    T (zero on a frame without memory)."""
     frames = [batch_of(setting, it) for it in items["a"][:2]]
     model.train()
     weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "tracked" not in k}
-    for inputs in INPUT_SETS:
+    sets = input_sets(model)
+    assert sets == (list(INPUT_SETS) if setting.config != "paper_lc" else ["L", "LC"])
+    for inputs in sets:
         model.reset_memory()
         for k, batch in enumerate(frames):
             model.zero_grad(set_to_none=True)
-            out = model(batch, inputs)
+            with without_drop_path(model):
+                out = model(batch, inputs)
             assert out.inputs == inputs
             assert out.bev.shape == (1, model.out_channels, *model.bev_shape)
             assert torch.isfinite(out.bev).all()
@@ -134,7 +181,8 @@ def test_input_sets_forward_backward_with_shared_weights(setting, model, items):
             grads = grads_by_module(model)
             assert grads["lidar"] == grads["backbone3d"] == grads["bev"] == "all", (inputs, k, grads)
             assert grads["camera"] == ("all" if "C" in inputs else "none"), (inputs, k, grads)
-            assert grads["temporal"] == ("none" if "T" not in inputs else "all" if k == 1 else "zero"), (inputs, k)
+            if model.temporal is not None:
+                assert grads["temporal"] == ("none" if "T" not in inputs else "all" if k == 1 else "zero"), (inputs, k)
     model.zero_grad(set_to_none=True)
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
 
@@ -159,20 +207,23 @@ def test_batch_with_an_empty_sample(setting, model, items):
     a = items["a"]
     first, second = (batch_of(setting, a[k], without_points(a[k])) for k in (0, 1))
     assert int((second.points[:, 0] == 1).sum()) == 0
+    full = input_sets(model)[-1]  # LCT, or LC without a temporal memory
     model.train()
     model.reset_memory()
     with torch.no_grad():
-        model(first, "LCT")
-    stored_camera_only = model.temporal.slot(1).world_xyz.shape[0]
-    assert stored_camera_only > 0
-    out = model(second, "LCT")
+        model(first, full)
+    if model.temporal is not None:
+        stored_camera_only = model.temporal.slot(1).world_xyz.shape[0]
+        assert stored_camera_only > 0
+    out = model(second, full)
     out.bev.square().mean().backward()
     assert out.bev.shape[0] == 2 and torch.isfinite(out.bev).all()
-    assert out.temporal_used.tolist() == [True, True]
+    assert out.temporal_used.tolist() == ([True, True] if model.temporal is not None else [False, False])
     lidar = model.encode_lidar(second).coords
     assert int((lidar[:, 0] == 1).sum()) == 0 and int((lidar[:, 0] == 0).sum()) > 0
-    assert int((out.voxels.coords[:, 0] == 1).sum()) > 0  # camera + temporal voxels of slot 1
+    assert int((out.voxels.coords[:, 0] == 1).sum()) > 0  # camera (+ temporal) voxels of slot 1
     assert all(p.grad is not None for p in model.parameters())
+    del out
 
     model.zero_grad(set_to_none=True)
     out = model(second, "L")
@@ -182,6 +233,8 @@ def test_batch_with_an_empty_sample(setting, model, items):
 
 
 def test_temporal_memory_is_used_and_resets(setting, model, items):
+    if model.temporal is None:
+        pytest.skip(f"{setting.config} has no temporal memory (paper_lct runs this test)")
     a, b = items["a"], items["b"]
     model.eval()
     model.reset_memory()
@@ -253,7 +306,7 @@ def test_camera_branch_contributes_voxels_where_the_cameras_see(setting, model, 
     cam = out.camera.voxels
     assert cam.num_voxels > 0 and out.counts["merged"] > out.counts["lidar"]
     assert not torch.allclose(out.bev, lidar_only.bev)
-    centres = model.temporal.voxel_centres(cam.coords)
+    centres = voxel_centres(model, cam.coords)
     size = torch.tensor(model.config.grid.voxel_size, dtype=torch.float64)
     radius = float(size.norm()) / 2
     start, stop, _ = model.config.camera.depth_bins
@@ -261,8 +314,7 @@ def test_camera_branch_contributes_voxels_where_the_cameras_see(setting, model, 
     assert hits.any(1).all(), f"{int((~hits.any(1)).sum())} camera voxels outside every camera"
     assert hits.sum(0).min() > 0  # every camera lifts something
     # the LiDAR voxels are not confined so: the check can fail (e.g. points above every camera's view)
-    lidar_hits = camera_hits(batch, model.temporal.voxel_centres(model.encode_lidar(batch).coords), (start, stop),
-                             radius)
+    lidar_hits = camera_hits(batch, voxel_centres(model, model.encode_lidar(batch).coords), (start, stop), radius)
     assert not lidar_hits.any(1).all()
 
 
