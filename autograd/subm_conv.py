@@ -79,12 +79,22 @@ def _kernel_tuple(name: str, value: object, *, odd: bool) -> Int3:
     return out
 
 
+def _nonzero(mask: torch.Tensor, count: int) -> torch.Tensor:
+    """int64 [count] positions of the set entries of a 1-D bool ``mask`` holding ``count`` of them; with the count
+    known, ``nonzero_static`` needs no host sync for the size (plain ``nonzero`` where a torch lacks its kernel)."""
+    try:
+        return torch.nonzero_static(mask, size=count).squeeze(1)
+    except (NotImplementedError, RuntimeError):
+        return mask.nonzero().squeeze(1)
+
+
 def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_size: int | Sequence[int] = 3,
                      dilation: int | Sequence[int] = 1, *, backend: str | None = None) -> KernelMap:
     """The rulebook of ``coords`` int32 [N, 4] (b, z, y, x), unique, inside ``spatial_shape`` (Z, Y, X).
 
     kernel_size / dilation: an int or (kz, ky, kx); kernel sizes must be odd. Raises ``ValueError`` on
-    duplicated coords. One host synchronisation (the pair counts).
+    duplicated coords or coords outside the grid. Three host synchronisations: the bounds check, the duplicate
+    count, the pair counts.
     """
     checks.tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
     if coords.shape[1] != 4:
@@ -95,7 +105,7 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     n = coords.shape[0]
     if n:
         upper = torch.tensor(shape, dtype=torch.int32, device=coords.device)
-        if bool((coords < 0).any()) or bool((coords[:, 1:] >= upper).any()):
+        if bool(((coords < 0).any(1) | (coords[:, 1:] >= upper).any(1)).any()):  # one host sync
             raise ValueError(f"coords: expected batch >= 0 and (z, y, x) inside spatial_shape {shape}")
     table, duplicates = kernel("subm_conv", "neighbors", current_backend(backend))(coords, shape, size, dil)
     if duplicates:
@@ -109,7 +119,7 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     for c in counts:
         starts.append(starts[-1] + c)
     # Row-major entries: offset-major, sorted by output. int64: torch's index ops run slower on int32 on the CPU.
-    entries = valid.view(-1).nonzero().squeeze(1)
+    entries = _nonzero(valid.view(-1), starts[-1])
     in_index = table.view(-1).index_select(0, entries).long()
     out_index = entries.remainder_(max(table.shape[1], 1))
     _stats["builds"] += 1
