@@ -55,11 +55,41 @@ def array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return warp().from_torch(tensor, dtype=dtype, requires_grad=False)
 
 
+@functools.cache
+def _descriptor_type() -> Any:
+    """Warp's array descriptor struct (what ``from_torch(return_ctype=True)`` builds; not exported by name)."""
+    import warp._src.types as warp_types
+
+    return warp_types.array_t
+
+
+@functools.cache
+def _element_layout(torch_dtype: torch.dtype, dtype: Any) -> tuple[int, tuple[int, ...]]:
+    """(bytes of one scalar, trailing shape an element consumes) of Warp ``dtype`` (None: torch_dtype's own)
+    over a tensor of ``torch_dtype``; TypeError where the scalar sizes differ."""
+    wp = warp()
+    dtype = wp.dtype_from_torch(torch_dtype) if dtype is None else dtype
+    scalar = getattr(dtype, "_wp_scalar_type_", dtype)
+    if wp.types.type_size_in_bytes(scalar) != torch.empty(0, dtype=torch_dtype).element_size():
+        raise TypeError(f"tensor: a {torch_dtype} tensor cannot be viewed as Warp {dtype}")
+    return wp.types.type_size_in_bytes(scalar), tuple(getattr(dtype, "_shape_", ()))
+
+
 def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     """A zero-copy Warp array descriptor over ``tensor`` for a launch of a kernel with concrete (not ``Any``)
     array types: 2-3x cheaper to build and to pass than ``array``'s ``wp.array`` (the launch skips its checks).
-    It holds a reference to ``tensor``, as a ``wp.array`` from ``from_torch`` does."""
-    descriptor = warp().from_torch(tensor, dtype=dtype, requires_grad=False, return_ctype=True)
+    Built here rather than by ``from_torch(return_ctype=True)`` (the same descriptor, a third of the host time:
+    every op builds several per launch). It holds a reference to ``tensor``, as a ``wp.array`` does."""
+    size, inner = _element_layout(tensor.dtype, dtype)
+    shape, strides = tuple(tensor.shape), tensor.stride()
+    if inner:
+        k = len(inner)
+        if shape[-k:] != inner or strides[-1] != 1 or (k > 1 and strides[-2] != inner[-1]):
+            raise ValueError(f"tensor: shape {shape} / strides {strides} do not end in a contiguous {inner} element")
+        shape, strides = shape[:-k] or (1,), strides[:-k] or (1,)
+    if len(shape) > 4:
+        raise ValueError(f"tensor: Warp arrays have at most 4 dimensions, got shape {shape}")
+    descriptor = _descriptor_type()(tensor.data_ptr(), 0, len(shape), shape, [s * size for s in strides])
     descriptor._tensor = tensor
     return descriptor
 

@@ -3,6 +3,7 @@
 import gc
 import weakref
 
+import pytest
 import torch
 
 from unilion.kernels import warp_common as wc
@@ -33,3 +34,38 @@ def test_descriptor_and_array_launches_agree(device):
     assert (padded[:, 0] == -1).all() and (padded[:, 5] == -1).all()
     b, z, y, x = through_arrays.long().unbind(1)
     assert torch.equal(((b * 3 + z) * 5 + y) * 7 + x, keys)
+
+
+@pytest.mark.parametrize("case", ["float32", "vec4", "mat33", "int64", "strided", "vec16", "bfloat16", "vec8h",
+                                  "vec4i_of_int32", "empty", "empty_vec4", "one_vec4", "uint32_of_int32"])
+def test_kernel_array_is_from_torchs_descriptor(case):
+    """``kernel_array`` builds the descriptor ``from_torch(return_ctype=True)`` would: pointer, shape, strides."""
+    wp = warp_runtime.warp()
+    tensor, dtype = {
+        "float32": (torch.zeros(3, 4), None), "vec4": (torch.zeros(3, 4, 4), wp.vec4),
+        "mat33": (torch.zeros(5, 2, 3, 3), wp.mat33), "int64": (torch.zeros(6, dtype=torch.int64), None),
+        "strided": (torch.zeros(4, 8, dtype=torch.int32)[:, 1:5], None),
+        "vec16": (torch.zeros(2, 3, 16), wp.types.vector(16, wp.float32)),
+        "bfloat16": (torch.zeros(4, dtype=torch.bfloat16), None),
+        "vec8h": (torch.zeros(4, 8, dtype=torch.float16), wp.types.vector(8, wp.float16)),
+        "vec4i_of_int32": (torch.zeros(4, 4, dtype=torch.int32), wp.types.vector(4, wp.int32)),
+        "empty": (torch.zeros(0, 4), None), "empty_vec4": (torch.zeros(0, 4), wp.vec4),
+        "one_vec4": (torch.zeros(4), wp.vec4), "uint32_of_int32": (torch.zeros(5, dtype=torch.int32), wp.uint32),
+    }[case]
+    got = warp_runtime.kernel_array(tensor, dtype)
+    want = wp.from_torch(tensor, dtype=dtype, requires_grad=False, return_ctype=True)
+    assert (got.data, got.grad, got.ndim) == (want.data, want.grad, want.ndim)
+    assert list(got.shape)[:got.ndim] == list(want.shape)[:want.ndim]
+    assert list(got.strides)[:got.ndim] == list(want.strides)[:want.ndim]
+
+
+def test_kernel_array_rejects_bad_views():
+    wp = warp_runtime.warp()
+    with pytest.raises(ValueError, match="contiguous"):
+        warp_runtime.kernel_array(torch.zeros(3, 5), wp.vec4)
+    with pytest.raises(ValueError, match="contiguous"):
+        warp_runtime.kernel_array(torch.zeros(4, 2).T, wp.vec2)
+    with pytest.raises(TypeError, match="cannot be viewed"):
+        warp_runtime.kernel_array(torch.zeros(3, dtype=torch.float64), wp.float32)
+    with pytest.raises(ValueError, match="at most 4"):
+        warp_runtime.kernel_array(torch.zeros(1, 1, 1, 1, 2))
