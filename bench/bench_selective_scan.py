@@ -107,7 +107,8 @@ def parse_plan(name: str) -> Any:
     """A Warp ``Plan`` from its bench name: ``seq`` (one thread per channel) or ``CHUNKxSUB`` (chunk-parallel),
     then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep the sub-chunk starts, b backward state by
     state, w dB/dC block sums by warp shuffles, p two threads per (chunk, channel) in the chunk-parallel backward
-    (needs w; q four), d backward keeps the sub-chunk decays; then ``eN``: the forward's output pass loads N steps ahead (``Plan.prefetch``)."""
+    (needs w; q four), d backward keeps the sub-chunk decays; then ``eN``: the forward's output pass loads N
+    steps ahead (``Plan.prefetch``)."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
     match = re.fullmatch(rf"(seq|\d+x\d+)([{PLAN_FLAGS}]*)(?:e(\d+))?", name)
@@ -144,7 +145,8 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
             print(f"warp[{name}] vs warp[{first[0]}]: max relative difference {max(errors):.2e}", flush=True)
         calls[f"warp[{name}]"] = {
             "forward": functools.partial(warp_scan.forward, *args, False, plan),
-            "fwd+bwd": lambda plan=plan: warp_scan.backward(grad, None, *args, warp_scan.forward(*args, True, plan)[2], plan),
+            "fwd+bwd": lambda plan=plan: warp_scan.backward(grad, None, *args,
+                                                           warp_scan.forward(*args, True, plan)[2], plan),
             "backward": functools.partial(warp_scan.backward, grad, None, *args, saved, plan),
         }
     return calls

@@ -8,7 +8,8 @@ through a max / min insertion over lane vectors, which the CPU vectorises; float
 list. The foundation's unique merges the keys; the candidates are grouped by voxel in candidate order (a
 counting sort on the CPU's one thread, a stable sort on CUDA) and one thread per voxel sums weight * feature
 rows (a gather: no float atomics, each output row written once, the same sums on every run). Backward: one
-kernel per pixel gathers its candidates' voxel gradients into the feature row and the probability gradients. Rows move as 16-byte (CUDA) or 32-byte (CPU) vectors.
+kernel per pixel gathers its candidates' voxel gradients into the feature row and the probability gradients.
+Rows move as 16-byte (CUDA) or 32-byte (CPU) vectors.
 
 The geometry kernels are compiled without floating-point contraction (``fuse_fp`` off), so they round
 exactly as the reference does, on CPU and CUDA alike. On the CPU the per-pixel and per-voxel kernels run

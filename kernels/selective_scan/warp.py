@@ -1056,8 +1056,8 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
 
     Inputs as in ``reference`` (float32 or float64, B/C 4-D). u, delta, z may have any strides: the
     chunk-parallel schedule (CUDA) reads them in place (time-major ones, i.e. transposed (batch, L, dim)
-    tensors, coalesce) and lays the output out as u; the sequential one (CPU) makes them contiguous. ``plan`` overrides the device's schedule
-    (``Plan.for_device``); ``backward`` must be given the same."""
+    tensors, coalesce) and lays the output out as u; the sequential one (CPU) makes them contiguous. ``plan``
+    overrides the device's schedule (``Plan.for_device``); ``backward`` must be given the same."""
     batch, dim, length = u.shape
     n = A.shape[1]
     plan = plan or Plan.for_device(u.device)

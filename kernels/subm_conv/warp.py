@@ -185,7 +185,8 @@ def _words(tensor: torch.Tensor) -> tuple[Any, int]:
     row_bytes = channels * tensor.element_size()
     if row_bytes % 16 or row_bytes == 0:
         return wc.arr(tensor), channels
-    return wc.arr(tensor.view(torch.int32).view(rows, row_bytes // 16, 4), wp.types.vector(4, wp.int32)), row_bytes // 16
+    words = row_bytes // 16
+    return wc.arr(tensor.view(torch.int32).view(rows, words, 4), wp.types.vector(4, wp.int32)), words
 
 
 def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
