@@ -2,7 +2,9 @@
 # On the GPU machine (see ../shared/device/README.md), after Warp and Taichi are in /tmp/site:
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
-# STEPS (space-separated: tests ops scan mixer subm lift profile backbone backbone_ref) picks a subset; SCAN_BACKENDS the scan's backends
+# STEPS (space-separated: tests ops scan mixer subm lift profile backbone backbone_ckpt backbone_ref) picks a subset
+# (backbone_ckpt: batch 2 with block checkpointing, for the 40 GB target; BACKBONE_CONFIGS / BACKBONE_BATCHES /
+# BACKBONE_TAG / BACKBONE_REF_REPEAT narrow the backbone steps and name their files); SCAN_BACKENDS the scan's backends
 # (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
 # SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times; SCAN_ARGS more bench arguments
 # (e.g. --kernel-times); TESTS_PATHS / TESTS_K the test files and -k expression of the tests step (tests, cuda);
@@ -38,11 +40,14 @@ for name in $steps; do  # in the order given
     lift) step lift 120 python3 bench/bench_camera_lift.py --device cuda ${LIFT_ARGS:-} ;;
     profile) step profile 300 python3 bench/profile_cuda.py ${PROFILE_ARGS:-} ;;
     backbone) step backbone "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
-      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch 1 2 --backend warp ${BACKBONE_ARGS:-} \
-      --json "$OUT/backbone_warp.json" --markdown "$OUT/backbone_warp.md" ;;
+      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch ${BACKBONE_BATCHES:-1 2} --backend warp ${BACKBONE_ARGS:-} \
+      --json "$OUT/backbone_warp${BACKBONE_TAG:-}.json" --markdown "$OUT/backbone_warp${BACKBONE_TAG:-}.md" ;;
+    backbone_ckpt) step backbone_ckpt "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
+      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch 2 --backend warp --checkpoint --no-modules --repeat 3 \
+      --json "$OUT/backbone_ckpt.json" --markdown "$OUT/backbone_ckpt.md" ;;
     backbone_ref) step backbone_ref "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
-      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch 1 2 --backend reference --no-modules --repeat 2 \
-      ${BACKBONE_ARGS:-} --json "$OUT/backbone_ref.json" --markdown "$OUT/backbone_ref.md" ;;
+      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch ${BACKBONE_BATCHES:-1 2} --backend reference --no-modules \
+      --repeat ${BACKBONE_REF_REPEAT:-2} ${BACKBONE_ARGS:-} --json "$OUT/backbone_ref.json" --markdown "$OUT/backbone_ref.md" ;;
     *) echo "unknown step $name" ;;
   esac
 done
