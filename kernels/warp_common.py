@@ -190,6 +190,20 @@ def karg(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return warp_runtime.kernel_array(tensor, dtype)
 
 
+# Device types whose row sums group the rows by a stable sort (the same order on every run): float atomics from
+# many threads add in a different order each run. The CPU's one-thread launches add in row order anyway.
+SORTED_GROUPING = {"cuda"}
+
+
+def segment_order(index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows grouped by segment, ascending within each (a stable sort; rows with a negative index last):
+    (order int64 [P], starts int64 [M + 1]), segment s holding order[starts[s]:starts[s + 1]]."""
+    keys = torch.where(index >= 0, index, num_segments)
+    sorted_keys, order = torch.sort(keys, stable=True)
+    starts = torch.searchsorted(sorted_keys, torch.arange(num_segments + 1, device=index.device))
+    return order, starts
+
+
 def sort_pairs(keys: torch.Tensor, values: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Stable radix sort of int64 ``keys`` (low ``bits`` bits) with int64 ``values``; returns new tensors."""
     n = keys.shape[0]

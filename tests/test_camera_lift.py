@@ -137,8 +137,8 @@ def test_matches_reference(backend, device, case, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_warp_sorted_grouping_matches_reference(monkeypatch, case, dtype):
     """The CUDA way of grouping candidates by voxel (a stable sort), run on the CPU."""
-    import unilion.kernels.camera_lift.warp as warp_lift
-    monkeypatch.setattr(warp_lift, "SORTED_GROUPING", {"cpu", "cuda"})
+    from unilion.kernels import warp_common as wc
+    monkeypatch.setattr(wc, "SORTED_GROUPING", {"cpu", "cuda"})
     test_matches_reference("warp", torch.device("cpu"), case, dtype)
 
 

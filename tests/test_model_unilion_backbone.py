@@ -376,8 +376,7 @@ def test_input_set_names_and_missing_branches():
 def test_cuda_sum_order_gives_the_cpu_output(setting, items, monkeypatch):
     """The CUDA ways of summing voxel rows (scatter_reduce's stable-sort segments, the lift's stable-sort grouping),
     forced on the CPU, give the CPU path's backbone output bit for bit: both add each voxel's rows in row order."""
-    import unilion.kernels.camera_lift.warp as warp_lift
-    import unilion.kernels.scatter_reduce.warp as warp_reduce
+    from unilion.kernels import warp_common as wc
 
     if setting.device != "cpu":
         pytest.skip("a CPU comparison: the tiny setting runs it")
@@ -386,7 +385,6 @@ def test_cuda_sum_order_gives_the_cpu_output(setting, items, monkeypatch):
     model.eval()
     with torch.no_grad():
         plain = model(batch, "LC").bev
-        monkeypatch.setattr(warp_reduce, "SORTED_SUMS", {"cpu", "cuda"})
-        monkeypatch.setattr(warp_lift, "SORTED_GROUPING", {"cpu", "cuda"})
+        monkeypatch.setattr(wc, "SORTED_GROUPING", {"cpu", "cuda"})
         sorted_sums = model(batch, "LC").bev
     assert torch.equal(sorted_sums, plain)

@@ -91,12 +91,12 @@ def test_bad_input(backend, call, error, match):
 def test_warp_sorted_sums_are_the_one_thread_sums(monkeypatch, device, reduce, shape):
     """The deterministic sums (rows gathered per segment in a stable sort: the CUDA path, forced here on every
     device) equal the reference, and on the CPU equal its one-thread atomic adds bit for bit (same order)."""
-    import unilion.kernels.scatter_reduce.warp as warp_reduce
+    from unilion.kernels import warp_common as wc
 
     rows, segments, channels = shape
     src, index = make(rows, segments, channels, seed=rows + 1, dtype=torch.float32, device=device)
     plain = ua.scatter_reduce(src.cpu(), index.cpu(), segments, reduce, backend="warp")
-    monkeypatch.setattr(warp_reduce, "SORTED_SUMS", {"cpu", "cuda"})
+    monkeypatch.setattr(wc, "SORTED_GROUPING", {"cpu", "cuda"})
     got = ua.scatter_reduce(src, index, segments, reduce, backend="warp")
     again = ua.scatter_reduce(src, index, segments, reduce, backend="warp")
     ref = ua.scatter_reduce(src.cpu(), index.cpu(), segments, reduce, backend="reference")

@@ -282,8 +282,6 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
 
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
-SORTED_GROUPING = {"cuda"}  # device types that group candidates by voxel with a stable sort (deterministic), not
-#                            group_by_voxel's atomics (in candidate order on the CPU's one thread only)
 
 
 def _shards(like: torch.Tensor, work: int, grain: int) -> int:
@@ -377,10 +375,10 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     out = torch.empty((m, channels), dtype=rows.dtype, device=device)
     if channels and m:
         # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels
-        starts, _ = wc.exclusive_scan(counts, total=False)  # no sync: the valid candidates fit in keys' length
-        if device.type in SORTED_GROUPING:  # valid candidates first, by voxel, in candidate order
-            order = torch.sort(torch.where(inverse >= 0, inverse, m), stable=True)[1].to(torch.int32)
-        else:
+        if device.type in wc.SORTED_GROUPING:  # valid candidates first, by voxel, in candidate order
+            order, starts = (t.to(torch.int32) for t in wc.segment_order(inverse, m))
+        else:  # group_by_voxel's atomics: in candidate order on the CPU's one thread
+            starts, _ = wc.exclusive_scan(counts, total=False)  # no sync: the valid candidates fit in keys' length
             order = torch.empty(keys.shape[0], dtype=torch.int32, device=device)
             filled = torch.zeros(m, dtype=torch.int32, device=device)
             wc.launch(group_by_voxel, keys.shape[0],

@@ -1,8 +1,8 @@
 """Warp segment reductions and row gathers (float32 and float64).
 
 Row kernels launch as (rows, lanes): lane t handles channels t, t + lanes, ... (see
-``warp_common.channel_lanes``). Sums on CUDA gather each segment's rows in row order (deterministic); on
-the CPU (one thread) atomic adds run in that order anyway. Conventions as in the reference: negative index
+``warp_common.channel_lanes``). Sums on CUDA gather each segment's rows in row order
+(``warp_common.SORTED_GROUPING``: deterministic); on the CPU (one thread) atomic adds run in that order anyway. Conventions as in the reference: negative index
 rows are skipped, empty segments give 0, max's argmax is the lowest row attaining the maximum.
 """
 
@@ -115,19 +115,6 @@ def scatter_to_argmax_kernel(grad_out: wp.array2d(dtype=Any), argmax: wp.array2d
             grad_src[wp.int32(row), c] = grad_out[seg, c]
 
 
-SORTED_SUMS = {"cuda"}  # device types whose sums go through a stable sort by segment: deterministic, where float
-#                        atomics from many threads add in a different order each run (the CPU's one thread does not)
-
-
-def _segment_order(index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows grouped by segment, ascending within each (a stable sort; skipped rows last): (order int64 [P],
-    starts int64 [M + 1], segment s holding order[starts[s]:starts[s + 1]])."""
-    keys = torch.where(index >= 0, index, num_segments)
-    sorted_keys, order = torch.sort(keys, stable=True)
-    starts = torch.searchsorted(sorted_keys, torch.arange(num_segments + 1, device=index.device))
-    return order, starts
-
-
 def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, reduce: str
                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """src float [P, C], index int64 [P] in [-1, M) -> (out [M, C], aux); see the reference."""
@@ -141,8 +128,8 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
             src_vectors, width = wc.row_vectors(src)
             vector_lanes = wc.channel_lanes(src, channels // width)
             out_vectors = wc.row_vectors(out)[0]
-            if src.device.type in SORTED_SUMS:
-                order, starts = _segment_order(index, num_segments)
+            if src.device.type in wc.SORTED_GROUPING:
+                order, starts = wc.segment_order(index, num_segments)
                 wc.launch(sum_sorted_rows, (num_segments, vector_lanes),
                           [src_vectors, wc.arr(order), wc.arr(starts), vector_lanes, out_vectors], src)
             else:
