@@ -100,14 +100,14 @@ def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
     return {"forward": fwd, "fwd+bwd": fwd + bwd, "backward": bwd}
 
 
-PLAN_FLAGS = "afsbwpqd"
+PLAN_FLAGS = "afsbwpq"
 
 
 def parse_plan(name: str) -> Any:
     """A Warp ``Plan`` from its bench name: ``seq`` (one thread per channel) or ``CHUNKxSUB`` (chunk-parallel),
     then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep the sub-chunk starts, b backward state by
     state, w dB/dC block sums by warp shuffles, p two threads per (chunk, channel) in the chunk-parallel backward
-    (needs w; q four), d backward keeps the sub-chunk decays; then ``eN``: the forward's output pass loads N
+    (needs w; q four); then ``eN``: the forward's output pass loads N
     steps ahead (``Plan.prefetch``)."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
@@ -118,7 +118,7 @@ def parse_plan(name: str) -> Any:
     chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
     return warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
                           keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
-                          split=4 if "q" in flags else 2 if "p" in flags else 1, keep_decays="d" in flags,
+                          split=4 if "q" in flags else 2 if "p" in flags else 1,
                           prefetch=int(prefetch or 1))
 
 
@@ -190,12 +190,10 @@ def main() -> None:
     parser.add_argument("--kernel-times", action="store_true", help="per-kernel times of the --warp-plans")
     parser.add_argument("--layout", default="contiguous", choices=["contiguous", "time-major"],
                         help="of u, delta, z and the output gradient")
-    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[f]|seq",
-                        help="Warp schedules timed alone (suffixes f: CUDA fast math; a: dB/dC by plain atomics; "
-                             "s: backward keeps the sub-chunk starts; b: backward state by state; "
-                             "w: dB/dC block reduction by warp shuffles, not tile sums; p: two threads per (chunk, channel) "
-                             "in the backward, each with half of the states (with w; q: four threads); d: backward keeps the "
-                             "sub-chunk decays)")
+    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[flags][eN]|seq",
+                        help="Warp schedules timed alone, named as parse_plan reads them (f fast math, a plain "
+                             "atomics, s kept starts, b by state, w shuffles, p / q two / four threads per (chunk, "
+                             "channel), eN prefetch)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape

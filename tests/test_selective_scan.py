@@ -124,31 +124,26 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
         assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
 
 
-@pytest.mark.parametrize("chunk,sub,keep_starts,by_state,keep_decays,prefetch", [
-    (16, 4, False, False, False, 1), (32, 2, False, False, False, 1), (32, 8, False, False, False, 1),
-    (64, 64, False, False, False, 1), (16, 4, True, False, False, 1), (32, 2, True, False, False, 1),
-    (64, 2, True, False, False, 1), (64, 2, True, False, True, 1), (32, 4, False, False, True, 1),
-    (16, 1, False, True, False, 1), (8, 1, False, True, False, 1), (64, 2, True, False, False, 4),
-    (16, 4, False, False, False, 3)])
+@pytest.mark.parametrize("chunk,sub,keep_starts,by_state,prefetch", [
+    (16, 4, False, False, 1), (32, 2, False, False, 1), (32, 8, False, False, 1), (64, 64, False, False, 1),
+    (16, 4, True, False, 1), (32, 2, True, False, 1), (64, 2, True, False, 1), (32, 4, False, False, 1),
+    (16, 1, False, True, 1), (8, 1, False, True, 1), (64, 2, True, False, 4), (16, 4, False, False, 3)])
 @pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
-def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, keep_decays, prefetch,
-                                                        case):
+def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, prefetch, case):
     """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 64x2 with kept sub-chunk starts
     is the CUDA default, whose shuffles and thread pairs only run on CUDA), run on the CPU."""
     from unilion.kernels.selective_scan import warp
 
-    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, keep_decays=keep_decays,
-                     prefetch=prefetch)
+    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, prefetch=prefetch)
     check_plan_against_reference(plan, case, torch.device("cpu"))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA-only schedule options need a GPU")
 @pytest.mark.parametrize("options", [dict(), dict(shuffle=True), dict(shuffle=True, split=2),
                                      dict(shuffle=True, split=2, keep_starts=True), dict(keep_starts=True),
-                                     dict(shuffle=True, split=2, keep_starts=True, keep_decays=True),
-                                     dict(shuffle=True, split=4, keep_starts=True, keep_decays=True),
+                                     dict(shuffle=True, split=4, keep_starts=True),
                                      dict(shuffle=True, split=2, keep_starts=True, prefetch=4),
                                      dict(shuffle=True, split=2, keep_starts=True, prefetch=3),
                                      dict(chunk=8, sub=1, by_state=True)], ids=str)

@@ -74,9 +74,6 @@ class Plan:
     #                         steps, scalar states in registers (``chunk_backward_states``); ``sub`` unused
     shuffle: bool = False  # CUDA backward's block reduction of dB/dC: warp shuffles (power-of-two N <= 16) rather
     #                        than tile sums (on in the CUDA default: 11 % off chunk_backward on an H100)
-    keep_decays: bool = False  # chunk-parallel backward: keep a sub-chunk's decays exp(dt A), dt and softplus'
-    #                            from the recompute for the reverse steps (registers) instead of computing them
-    #                            twice (untimed)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1, 2 or
     #                 4 <= N where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
@@ -118,7 +115,7 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = False, split: int = 1, keep_decays: bool = False, prefetch: int = 1
+             shuffle: bool = False, split: int = 1, prefetch: int = 1
              ) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
@@ -126,8 +123,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     math (CUDA), whether the schedule is chunk-parallel (whose kernels read per-step arrays of any strides),
     and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
-    block reduction; ``keep_decays`` whether it keeps a sub-chunk's decays from the recompute for the reverse
-    steps; ``prefetch`` steps whose inputs the chunk-parallel forward's output pass loads at a time)."""
+    block reduction; ``prefetch`` steps whose inputs the chunk-parallel forward's output pass loads at a
+    time)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -139,7 +136,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     psub_states = sub_states if split == 1 else wp.types.matrix(shape=(nsub, pn), dtype=scalar)
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
     psub_rows = sub_rows if split == 1 else wp.types.matrix(shape=(sub, pn), dtype=scalar)
-    sub_steps = wp.types.vector(length=sub, dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     pre_steps = wp.types.vector(length=prefetch, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
@@ -722,9 +718,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dD_acc = zero
         dbias_acc = zero
         hs = psub_rows()
-        decays = psub_rows()
-        dts = sub_steps()
-        dsps = sub_steps()
         span = chunk_span(item, length)
         t0 = span[0]
         t1 = span[1]
@@ -749,33 +742,19 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
                 for i in range(sub):
                     if s0 + i < t1:
-                        if wp.static(keep_decays):  # the reverse step reuses them: N / split + 3 exps a step fewer
-                            x = delta[ix(pdelta, s0 + i)] + db
-                            dts[i] = x
-                            dsps[i] = one
-                            if use_softplus != 0:
-                                dts[i] = softplus1(x)
-                                dsps[i] = sigmoid1(x)
-                            decays[i] = pvexp(dts[i] * a)
-                            h = wp.cw_mul(decays[i], h) + (dts[i] * u[ix(pu, s0 + i)]) * Bt[bc + (s0 + i) * split]
-                        else:
-                            h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
+                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, s0 + i, h)
                     hs[i] = h
                 for ir in range(sub):
                     i = sub - 1 - ir
                     t = s0 + i
                     if t < t1:
                         h = hs[i]
-                        if wp.static(keep_decays):
-                            dt = dts[i]
-                            dsp = dsps[i]
-                        else:
-                            x = delta[ix(pdelta, t)] + db
-                            dt = x
-                            dsp = one
-                            if use_softplus != 0:
-                                dt = softplus1(x)
-                                dsp = sigmoid1(x)
+                        x = delta[ix(pdelta, t)] + db
+                        dt = x
+                        dsp = one
+                        if use_softplus != 0:
+                            dt = softplus1(x)
+                            dsp = sigmoid1(x)
                         ut = u[ix(pu, t)]
                         bt = Bt[bc + t * split]
                         ct = Ct[bc + t * split]
@@ -783,15 +762,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         if wp.static(gated):
                             zt = z[ix(pz, t)]
                             yt = share_sum(wp.dot(ct, h)) + dd * ut
-                            if wp.static(keep_decays):  # one exp: silu = z sg, silu' = sg (1 + z (1 - sg))
-                                sg = sigmoid1(zt)
-                                if share == 0:
-                                    dz[ix(pdz, t)] = dy * yt * (sg * (one + zt * (one - sg)))
-                                dy = dy * (zt * sg)
-                            else:
-                                if share == 0:
-                                    dz[ix(pdz, t)] = dy * yt * dsilu1(zt)
-                                dy = dy * silu1(zt)
+                            if share == 0:
+                                dz[ix(pdz, t)] = dy * yt * dsilu1(zt)
+                            dy = dy * silu1(zt)
                         g = carry + dy * ct
                         dtu = dt * ut
                         add_dC_dB_share(dCt, dBt, dC_flat, dB_flat, (bc - share) // split + t, dy * h, dtu * g,
@@ -806,10 +779,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                             du[ix(pdu, t)] = dy * dd + dt * gb
                         dbias_acc += ddx
                         dD_acc += dy * ut
-                        if wp.static(keep_decays):
-                            carry = wp.cw_mul(decays[i], g)
-                        else:
-                            carry = wp.cw_mul(pvexp(dt * a), g)
+                        carry = wp.cw_mul(pvexp(dt * a), g)
         dA_rows[at * split + share] = dA_acc
         if share == 0:
             dD_rows[at] = dD_acc
@@ -1024,7 +994,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     split = plan.split if plan.parallel and shuffled and n >= plan.split else 1
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
-                  plan.parallel and plan.by_state, plan.shuffle, split, plan.parallel and plan.keep_decays,
+                  plan.parallel and plan.by_state, plan.shuffle, split,
                   plan.prefetch if plan.parallel else 1)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
