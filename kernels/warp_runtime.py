@@ -69,10 +69,10 @@ def _element_layout(torch_dtype: torch.dtype, dtype: Any) -> tuple[int, tuple[in
     over a tensor of ``torch_dtype``; TypeError where the scalar sizes differ."""
     wp = warp()
     dtype = wp.dtype_from_torch(torch_dtype) if dtype is None else dtype
-    scalar = getattr(dtype, "_wp_scalar_type_", dtype)
-    if wp.types.type_size_in_bytes(scalar) != torch.empty(0, dtype=torch_dtype).element_size():
+    size = wp.types.type_size_in_bytes(getattr(dtype, "_wp_scalar_type_", dtype))
+    if size != torch.empty(0, dtype=torch_dtype).element_size():
         raise TypeError(f"tensor: a {torch_dtype} tensor cannot be viewed as Warp {dtype}")
-    return wp.types.type_size_in_bytes(scalar), tuple(getattr(dtype, "_shape_", ()))
+    return size, tuple(getattr(dtype, "_shape_", ()))
 
 
 def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:

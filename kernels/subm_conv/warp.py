@@ -200,10 +200,10 @@ def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference
     """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C] (as 16-byte vectors where
     both are float32 / float64 rows of whole vectors)."""
     row_start, rows = reference.output_pairs(rulebook)
-    out_rows, product_rows, width = wc.arr(out), wc.arr(product), 1
     if out.dtype == product.dtype:
-        out_rows, width = wc.row_vectors(out)
-        product_rows = wc.row_vectors(product)[0]
+        (out_rows, width), product_rows = wc.row_vectors(out), wc.row_vectors(product)[0]
+    else:
+        out_rows, product_rows, width = wc.arr(out), wc.arr(product), 1
     lanes = wc.channel_lanes(out, out.shape[1] // width)
     wc.launch(sum_pair_rows, (out.shape[0], lanes),
               [product_rows, wc.arr(row_start), wc.arr(rows), lanes, out_rows], out)
