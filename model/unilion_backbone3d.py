@@ -57,6 +57,14 @@ def _block_step(block: nn.Module, down: nn.Module, x: SparseVoxels) -> SparseVox
     return down(block(x)).voxels
 
 
+def _checkpointed_block_step(block: nn.Module, down: nn.Module, x: SparseVoxels, features: torch.Tensor
+                             ) -> SparseVoxels:
+    """``_block_step`` with the features as a tensor argument: checkpoint stashes and replays the RNG state of the
+    devices of its tensor arguments only, so without it a CUDA drop path draws a new mask in the recompute (and
+    the voxel generation after it may pick other voxels)."""
+    return _block_step(block, down, x.replace(features=features))
+
+
 class UniLIONBackbone3D(nn.Module):
     """SparseVoxels [N, dim] on ``sparse_shape`` (Z, Y, X), possibly with duplicate sites -> SparseVoxels
     [M, dim] on ``out_spatial_shape`` (Z / 2^num_blocks, Y, X), coords sorted by key.
@@ -183,7 +191,8 @@ class UniLIONBackbone3D(nn.Module):
         x = x.replace(features=self.input_sfd_norm(x.features))
         for block, down in zip(self.blocks, self.downs):
             if self.checkpoint_blocks and torch.is_grad_enabled():
-                x = torch.utils.checkpoint.checkpoint(_block_step, block, down, x, use_reentrant=False)
+                x = torch.utils.checkpoint.checkpoint(_checkpointed_block_step, block, down, x, x.features,
+                                                     use_reentrant=False)
             else:
                 x = _block_step(block, down, x)
         return self.out_layer(x)

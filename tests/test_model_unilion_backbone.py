@@ -210,6 +210,8 @@ def test_batch_with_an_empty_sample(setting, model, items):
     full = input_sets(model)[-1]  # LCT, or LC without a temporal memory
     model.train()
     model.reset_memory()
+    # a batch of 2 at the paper config trains with block checkpointing (paper_lct needs ~80 GB without it)
+    model.checkpoint_blocks = setting.config != "tiny"
     with torch.no_grad():
         model(first, full)
     if model.temporal is not None:
@@ -230,6 +232,7 @@ def test_batch_with_an_empty_sample(setting, model, items):
     out.bev.square().mean().backward()
     assert torch.isfinite(out.bev).all() and int((out.voxels.coords[:, 0] == 1).sum()) == 0
     model.zero_grad(set_to_none=True)
+    model.checkpoint_blocks = False
 
 
 def test_temporal_memory_is_used_and_resets(setting, model, items):
@@ -339,7 +342,10 @@ def test_block_checkpointing_gives_the_same_output_and_gradients(setting, model,
     model.train()
     calls = []
     real = torch.utils.checkpoint.checkpoint
-    monkeypatch.setattr(torch.utils.checkpoint, "checkpoint", lambda *a, **k: calls.append(1) or real(*a, **k))
+    # checkpoint replays the RNG (drop path) only of its tensor arguments' devices: it must be given one
+    has_tensor = lambda args: any(isinstance(v, torch.Tensor) and v.device.type == setting.device for v in args)
+    monkeypatch.setattr(torch.utils.checkpoint, "checkpoint",
+                        lambda *a, **k: calls.append(has_tensor(a)) or real(*a, **k))
     results = []
     for checkpoint in (False, True):
         model.checkpoint_blocks = checkpoint
@@ -352,7 +358,7 @@ def test_block_checkpointing_gives_the_same_output_and_gradients(setting, model,
     model.checkpoint_blocks = False
     model.zero_grad(set_to_none=True)
     (bev0, grads0), (bev1, grads1) = results
-    assert len(calls) == model.backbone3d.num_blocks  # only the checkpointed run, once per block
+    assert len(calls) == model.backbone3d.num_blocks and all(calls)  # only the checkpointed run, once per block
     assert_same(setting, bev1, bev0)
     assert grads0.keys() == grads1.keys() and any(n.startswith("backbone3d.blocks.") for n in grads1)
     for name in grads0:
