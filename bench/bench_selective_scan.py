@@ -100,14 +100,15 @@ def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
     return {"forward": fwd, "fwd+bwd": fwd + bwd, "backward": bwd}
 
 
-PLAN_FLAGS = "afsbwpq"
+PLAN_FLAGS = "afsbwpqr"
 
 
 def parse_plan(name: str) -> Any:
     """A Warp ``Plan`` from its bench name: ``seq`` (one thread per channel) or ``CHUNKxSUB`` (chunk-parallel),
     then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep the sub-chunk starts, b backward state by
     state, w dB/dC block sums by warp shuffles, p two threads per (chunk, channel) in the chunk-parallel backward
-    (needs w; q four); then ``eN``: the forward's output pass loads N
+    (needs w; q four), r per-warp dB/dC slices instead of atomics (``Plan.partials``; needs w); then ``eN``: the
+    forward's output pass loads N
     steps ahead (``Plan.prefetch``)."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
@@ -119,7 +120,7 @@ def parse_plan(name: str) -> Any:
     return warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
                           keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
                           split=4 if "q" in flags else 2 if "p" in flags else 1,
-                          prefetch=int(prefetch or 1))
+                          partials="r" in flags, prefetch=int(prefetch or 1))
 
 
 def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"

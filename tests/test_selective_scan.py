@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -146,7 +147,9 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
                                      dict(shuffle=True, split=4, keep_starts=True),
                                      dict(shuffle=True, split=2, keep_starts=True, prefetch=4),
                                      dict(shuffle=True, split=2, keep_starts=True, prefetch=3),
-                                     dict(chunk=8, sub=1, by_state=True)], ids=str)
+                                     dict(chunk=8, sub=1, by_state=True), dict(shuffle=True, partials=True),
+                                     dict(shuffle=True, split=2, keep_starts=True, partials=True),
+                                     dict(shuffle=True, split=4, keep_starts=True, partials=True)], ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
 def test_warp_cuda_schedule_options_match_reference(options, case):
@@ -157,6 +160,22 @@ def test_warp_cuda_schedule_options_match_reference(options, case):
     options = {"chunk": 32, "sub": 2, **options}
     check_plan_against_reference(warp.Plan(True, options.pop("chunk"), options.pop("sub"), **options), case,
                                  torch.device("cuda"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the per-warp dB/dC slices are a CUDA option")
+def test_warp_cuda_partials_give_the_same_gradients_every_run():
+    """With ``Plan.partials`` no gradient is summed by atomics: two backward runs agree bit for bit."""
+    from unilion.kernels.selective_scan import warp
+
+    case = Case(1000, 16, groups=2, batch=2, dim=256)
+    x = make_inputs(case, device=torch.device("cuda"), seed=3)
+    args = (x["u"], x["delta"], x["A"], x["B"], x["C"], x["D"], x["z"], x["delta_bias"], True)
+    plan = dataclasses.replace(warp.Plan.for_device(torch.device("cuda")), partials=True)
+    _, _, saved = warp.forward(*args, True, plan)
+    grad_out = torch.randn(case.batch, case.dim, case.length, device="cuda")
+    first, second = (warp.backward(grad_out, None, *args, saved, plan) for _ in range(2))
+    for name, a, b in zip(("du", "ddelta", "dA", "dB", "dC", "dD", "dz", "ddelta_bias"), first, second):
+        assert torch.equal(a, b), name
 
 
 def check_plan_against_reference(plan, case: Case, device: torch.device) -> None:

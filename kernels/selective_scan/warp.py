@@ -76,6 +76,9 @@ class Plan:
     #                        than tile sums (on in the CUDA default: 11 % off chunk_backward on an H100)
     split: int = 1  # chunk-parallel backward: threads per (chunk, channel), each with N / split states (1, 2 or
     #                 4 <= N where the shuffled reduction applies, else 1: CUDA, power-of-two N <= 16, 32 | group size)
+    partials: bool = False  # chunk-parallel CUDA backward with the shuffled reduction: each warp stores its dB/dC
+    #                         sums to a slice of its own (plain stores), summed over the slices after the launch:
+    #                         no atomics, and the same dB/dC every run
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
     #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
     #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
@@ -115,7 +118,7 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = False, split: int = 1, prefetch: int = 1
+             shuffle: bool = False, split: int = 1, prefetch: int = 1, partials: bool = False
              ) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
@@ -124,7 +127,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     and how its backward walks a chunk (``Plan.keep_starts``, ``Plan.by_state``, ``Plan.shuffle``; ``split``
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
     block reduction; ``prefetch`` steps whose inputs the chunk-parallel forward's output pass loads at a
-    time)."""
+    time; ``partials``: ``chunk_backward`` stores each warp's dB/dC sums to that warp's slice instead of adding
+    them atomically, see ``Plan.partials``)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -323,6 +327,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     if split != 1 and not (shuffled and split in (2, 4) and n >= split):
         raise ValueError(f"split {split}: needs 2 or 4 (<= N) and the shuffled block reduction (CUDA, power-of-two "
                          f"N <= 16)")
+    if partials and not (shuffled and chunk_parallel):
+        raise ValueError("partials: needs the chunk-parallel schedule and the shuffled block reduction")
 
     @wp.func_native(_SHFL_XOR)
     def shfl_xor(x: scalar, lanes: int) -> scalar: ...
@@ -350,9 +356,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 x += shfl_xor(x, 1 << k)
         return x
 
-    def block_adder(vt: Any, length: int, parts: int) -> Any:
-        """add(dCt, dBt, dC_flat, dB_flat, step, dc, db, tid): dC[step] += dc, dB[step] += db for a thread's
-        ``length`` = N / parts states (share tid % parts), summed over the block's channels first when tiled."""
+    def block_adder(vt: Any, length: int, parts: int, store: bool = False) -> Any:
+        """add(dCt, dBt, dC_flat, dB_flat, step, dc, db, tid, base): dC[step] += dc, dB[step] += db for a thread's
+        ``length`` = N / parts states (share tid % parts), summed over the block's channels first when tiled.
+        ``store`` (shuffled only): the warp's sums are stored at ``base`` + their index, not added."""
         pair = wp.types.vector(length=2 * length, dtype=scalar)
         h16, h8, h4, h2, h1 = (halving(w, parts) for w in (16, 8, 4, 2, 1))
 
@@ -374,7 +381,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         lane_sum = wp.func(lane_sum, inline=True)
 
         def add(dCt: wp.array(dtype=vt), dBt: wp.array(dtype=vt), dC_flat: wp.array(dtype=scalar),
-                dB_flat: wp.array(dtype=scalar), step: int, dc: vt, dbv: vt, tid: int):
+                dB_flat: wp.array(dtype=scalar), step: int, dc: vt, dbv: vt, tid: int, base: int):
             if wp.static(shuffled):
                 lane = tid & 31
                 v = pair()
@@ -384,10 +391,16 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 total = lane_sum(v, lane)
                 slot = lane // parts
                 state = step * n + (lane % parts) * length + slot % length
-                if slot < length:
-                    wp.atomic_add(dC_flat, state, total)
-                elif slot < 2 * length:
-                    wp.atomic_add(dB_flat, state, total)
+                if wp.static(store):
+                    if slot < length:
+                        dC_flat[base + state] = total
+                    elif slot < 2 * length:
+                        dB_flat[base + state] = total
+                else:
+                    if slot < length:
+                        wp.atomic_add(dC_flat, state, total)
+                    elif slot < 2 * length:
+                        wp.atomic_add(dB_flat, state, total)
             elif wp.static(tiled):
                 wp.tile_atomic_add(dC_flat, wp.tile_sum(wp.tile(dc), axis=1), offset=step * n)
                 wp.tile_atomic_add(dB_flat, wp.tile_sum(wp.tile(dbv), axis=1), offset=step * n)
@@ -395,11 +408,11 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                 wp.atomic_add(dCt, step, dc)
                 wp.atomic_add(dBt, step, dbv)
 
-        add.__name__ = add.__qualname__ = f"add_dC_dB{length}_{parts}"
+        add.__name__ = add.__qualname__ = f"{'store' if store else 'add'}_dC_dB{length}_{parts}"
         return wp.func(add, inline=True)
 
     add_dC_dB = block_adder(vec, n, 1)
-    add_dC_dB_share = add_dC_dB if split == 1 else block_adder(pvec, pn, split)
+    add_dC_dB_share = add_dC_dB if split == 1 and not partials else block_adder(pvec, pn, split, partials)
 
     @wp.func(inline=True)
     def share_sum(x: scalar) -> scalar:
@@ -662,7 +675,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         dy = dy * gates[j]
                     g = carry + dy * ct
                     dtu = dt * ut
-                    add_dC_dB(dCt, dBt, dC_flat, dB_flat, bc + t, dy * h, dtu * g, wp.tid())
+                    add_dC_dB(dCt, dBt, dC_flat, dB_flat, bc + t, dy * h, dtu * g, wp.tid(), 0)
                     gb = wp.dot(g, bt)
                     # exp(dt A) * h_{t-1} = h_t - dt u B_t: the decay term without h_{t-1}
                     ga = wp.cw_mul(g, h - dtu * bt)
@@ -714,6 +727,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         nchunks = (length + CHUNK - 1) // CHUNK
         at = row * nchunks + item[2]
         carry = carries[at * split + share]
+        base = 0
+        if wp.static(partials):  # the warp's slice: its place among the warps of the (batch, group)'s channels
+            base = ((item[1] % group_size) * split // 32) * (batch * groups * length * n)
         dA_acc = pvec()
         dD_acc = zero
         dbias_acc = zero
@@ -768,7 +784,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         g = carry + dy * ct
                         dtu = dt * ut
                         add_dC_dB_share(dCt, dBt, dC_flat, dB_flat, (bc - share) // split + t, dy * h, dtu * g,
-                                        wp.tid())
+                                        wp.tid(), base)
                         gb = wp.dot(g, bt)
                         ga = wp.cw_mul(g, h - dtu * bt)
                         dA_acc = dA_acc + dt * ga
@@ -894,7 +910,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                                  chunk_backward_states=chunk_backward_states,
                                  chunk_ends=chunk_ends,
                                  carry_states=carry_states, chunk_carries=chunk_carries, vec=vec, pvec=pvec, split=split,
-                                 block_dim=BLOCK if tiled else 0)
+                                 partials=partials, block_dim=BLOCK if tiled else 0)
 
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -979,6 +995,16 @@ def _per_step(t: torch.Tensor | None, plan: Plan) -> torch.Tensor | None:
     return t if t is None or plan.parallel else t.contiguous()
 
 
+def _warp_slices(u: torch.Tensor, B: torch.Tensor, split: int) -> int:
+    """Warps of 32 threads over one (batch, group)'s channels in ``chunk_backward`` (``split`` threads each)."""
+    return (u.shape[1] // B.shape[1]) * split // 32
+
+
+def _partials_fit(u: torch.Tensor, B: torch.Tensor, split: int) -> bool:
+    """Whether the per-warp dB/dC slices of ``Plan.partials`` stay int32-indexable."""
+    return _warp_slices(u, B, split) * u.shape[0] * B.shape[1] * u.shape[2] * B.shape[2] < 2 ** 31
+
+
 def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
             delta_softplus: bool, plan: Plan
@@ -992,10 +1018,12 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     tiled = cuda and plan.block_reduce and (dim // groups) % BLOCK == 0
     shuffled = tiled and plan.shuffle and n <= 16 and n & (n - 1) == 0
     split = plan.split if plan.parallel and shuffled and n >= plan.split else 1
+    partials = (plan.parallel and shuffled and plan.partials and not plan.by_state
+                and _partials_fit(u, B, split))
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
-                  plan.prefetch if plan.parallel else 1)
+                  plan.prefetch if plan.parallel else 1, partials)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
@@ -1075,10 +1103,12 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     dz = empty_like_layout(z) if z is not None else u
     strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
                                  DZ: dz if z is not None else None})
-    dBt = u.new_zeros(batch, groups, length, n)
-    dCt = u.new_zeros(batch, groups, length, n)
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
+    if ks.partials and parallel_launch:  # every warp stores its sums to a slice: nothing to zero
+        dBt, dCt = (u.new_empty(_warp_slices(u, B, ks.split), batch, groups, length, n) for _ in range(2))
+    else:
+        dBt, dCt = (u.new_zeros(batch, groups, length, n) for _ in range(2))
     rows = nchunks if parallel_launch else 1
     dA_rows = u.new_zeros(batch, dim, rows, n)
     dD_rows = u.new_zeros(batch, dim, rows)
@@ -1110,6 +1140,8 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                                  shares(saved), _span(grad_out), shares(carries), *outputs[:3], shares(dBt),
                                  shares(dCt), *outputs[5:7], shares(dA_rows), *outputs[8:], strides],
                                 like=u, block_dim=ks.block_dim or None)
+            if ks.partials:
+                dBt, dCt = dBt.sum(0), dCt.sum(0)
     else:
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
         _launch(ks.backward, channels, dim // groups,
