@@ -53,16 +53,10 @@ def _int_tuple(name: str, value: Sequence[int], length: int) -> tuple[int, ...]:
     return out
 
 
-def _block_step(block: nn.Module, down: nn.Module, x: SparseVoxels) -> SparseVoxels:
-    return down(block(x)).voxels
-
-
-def _checkpointed_block_step(block: nn.Module, down: nn.Module, x: SparseVoxels, features: torch.Tensor
-                             ) -> SparseVoxels:
-    """``_block_step`` with the features as a tensor argument: checkpoint stashes and replays the RNG state of the
-    devices of its tensor arguments only, so without it a CUDA drop path draws a new mask in the recompute (and
-    the voxel generation after it may pick other voxels)."""
-    return _block_step(block, down, x.replace(features=features))
+def _checkpointed_block(block: nn.Module, x: SparseVoxels, features: torch.Tensor) -> SparseVoxels:
+    """``block(x)`` with the features as a tensor argument: checkpoint stashes and replays the RNG state of the
+    devices of its tensor arguments only, so without it a CUDA drop path draws a new mask in the recompute."""
+    return block(x.replace(features=features))
 
 
 class UniLIONBackbone3D(nn.Module):
@@ -191,10 +185,12 @@ class UniLIONBackbone3D(nn.Module):
         x = x.replace(features=self.input_sfd_norm(x.features))
         for block, down in zip(self.blocks, self.downs):
             if self.checkpoint_blocks and torch.is_grad_enabled():
-                x = torch.utils.checkpoint.checkpoint(_checkpointed_block_step, block, down, x, x.features,
-                                                     use_reentrant=False)
+                # the merging after the block stays outside: its voxel generation picks voxels by their feature
+                # values, which a recompute through CUDA atomics (the reference's index_add_) may change
+                x = torch.utils.checkpoint.checkpoint(_checkpointed_block, block, x, x.features, use_reentrant=False)
             else:
-                x = _block_step(block, down, x)
+                x = block(x)
+            x = down(x).voxels
         return self.out_layer(x)
 
     def forward(self, voxels: SparseVoxels) -> SparseVoxels:
