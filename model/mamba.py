@@ -9,10 +9,9 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from unilion.autograd.selective_scan import selective_scan_fn
+from unilion.autograd.mamba_inner import mamba_inner_fn
 from unilion.model.drop_path import DropPath
 
 
@@ -44,28 +43,17 @@ class MambaDirection(nn.Module):
         self.A_log._no_weight_decay = True
         self.D._no_weight_decay = True
 
-    def forward(self, xz: torch.Tensor, backend: str | None = None) -> torch.Tensor:
-        """xz: (batch, L, 2 d_inner), x | z as in_proj gives them -> y * silu(z): (batch, L, d_inner).
+    def forward(self, xz: torch.Tensor, backend: str | None = None, reverse: bool = False) -> torch.Tensor:
+        """xz: (batch, L, 2 d_inner), x | z as in_proj gives them -> y * silu(z): (batch, L, d_inner); ``reverse``:
+        on the sequence reversed along L, the output reversed back.
 
-        Time-major throughout: the scan gets (batch, d_inner, L) views of (batch, L, ·) tensors, which the
-        Warp CUDA kernels read in place and coalesced, and returns its output the same way."""
-        x, z = xz.chunk(2, dim=-1)
-        x = F.silu(self.causal_conv(x))
-        dt, B, C = self.x_proj(x).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
-        delta = dt @ self.dt_proj.weight.t()  # the bias is applied inside the scan
+        One fused op (``mamba_inner_fn``): its backward recomputes the conv, x_proj and dt_proj from xz and keeps
+        only xz and the scan's chunk states, not the conv output, u or delta (3 d_inner values a token). The
+        scan gets time-major (batch, d_inner, L) views, which the Warp CUDA kernels read in place, coalesced."""
         A = -torch.exp(self.A_log.float())
-        y = selective_scan_fn(x.transpose(1, 2), delta.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2),
-                              self.D.float(), z=z.transpose(1, 2), delta_bias=self.dt_proj.bias.float(),
-                              delta_softplus=True, backend=backend)
-        return y.transpose(1, 2)
-
-    def causal_conv(self, x: torch.Tensor) -> torch.Tensor:
-        """Depthwise causal conv1d over L of x (batch, L, d_inner) -> (batch, L, d_inner), without transposing:
-        run as a channels-last conv2d over a (batch, d_inner, 1, L) view."""
-        length, width = x.shape[1], self.conv1d.kernel_size[0]
-        out = F.conv2d(x.transpose(1, 2).unsqueeze(2), self.conv1d.weight.unsqueeze(2), self.conv1d.bias,
-                       padding=(0, width - 1), groups=self.conv1d.groups)
-        return out[..., :length].squeeze(2).transpose(1, 2)
+        return mamba_inner_fn(xz, self.conv1d.weight, self.conv1d.bias, self.x_proj.weight, self.dt_proj.weight, A,
+                              self.D.float(), self.dt_proj.bias.float(), delta_softplus=True, reverse=reverse,
+                              backend=backend)
 
 
 class BidirectionalMamba(nn.Module):
@@ -92,7 +80,8 @@ class BidirectionalMamba(nn.Module):
         if x.dim() != 3 or x.shape[-1] != self.d_model:
             raise ValueError(f"x: expected (groups, G, {self.d_model}), got {tuple(x.shape)}")
         xz = self.in_proj(x)  # (groups, G, 2 d_inner): x | z
-        y = self.forward_scan(xz, self.backend) + self.backward_scan(xz.flip(1), self.backend).flip(1)
+        # both directions keep the same xz for their backward (the reversed one reverses it inside)
+        y = self.forward_scan(xz, self.backend) + self.backward_scan(xz, self.backend, reverse=True)
         return self.out_proj(y)
 
 
