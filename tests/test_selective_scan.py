@@ -149,7 +149,8 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
                                      dict(shuffle=True, split=2, keep_starts=True, prefetch=3),
                                      dict(chunk=8, sub=1, by_state=True), dict(shuffle=True, partials=True),
                                      dict(shuffle=True, split=2, keep_starts=True, partials=True),
-                                     dict(shuffle=True, split=4, keep_starts=True, partials=True)], ids=str)
+                                     dict(shuffle=True, split=4, keep_starts=True, partials=True),
+                                     dict(shuffle=True, split=2, keep_starts=True, backward_registers=96)], ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
 def test_warp_cuda_schedule_options_match_reference(options, case):
@@ -406,7 +407,9 @@ def test_empty_sequence_or_batch(backend, shape):
 
 @pytest.mark.parametrize("options,message", [(dict(chunk=64, sub=3), "multiple of sub"),
                                              (dict(split=3), "split must be"), (dict(prefetch=0), "prefetch must"),
-                                             (dict(prefetch=17), "prefetch must")], ids=str)
+                                             (dict(prefetch=17), "prefetch must"),
+                                             (dict(backward_registers=16), "backward_registers must"),
+                                             (dict(backward_registers=256), "backward_registers must")], ids=str)
 def test_warp_plan_rejects_bad_schedules(options, message):
     from unilion.kernels.selective_scan import warp
 

@@ -79,6 +79,8 @@ class Plan:
     partials: bool = False  # chunk-parallel CUDA backward with the shuffled reduction: each warp stores its dB/dC
     #                         sums to a slice of its own (plain stores), summed over the slices after the launch:
     #                         no atomics, and the same dB/dC every run
+    backward_registers: int = 0  # CUDA chunk_backward: a register cap (``__maxnreg__``; 0: the compiler's choice,
+    #                              153 at the default plan, so 12 warps an SM): fewer registers, more warps, spills
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
     #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
     #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
@@ -91,6 +93,8 @@ class Plan:
             raise ValueError(f"plan: split must be 1, 2 or 4, got {self.split}")
         if not 1 <= self.prefetch <= 16:
             raise ValueError(f"plan: prefetch must be in [1, 16], got {self.prefetch}")
+        if self.backward_registers and not 32 <= self.backward_registers <= 255:
+            raise ValueError(f"plan: backward_registers must be 0 or in [32, 255], got {self.backward_registers}")
 
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
@@ -118,8 +122,8 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 @functools.cache
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
-             shuffle: bool = False, split: int = 1, prefetch: int = 1, partials: bool = False
-             ) -> types.SimpleNamespace:
+             shuffle: bool = False, split: int = 1, prefetch: int = 1, partials: bool = False,
+             backward_registers: int = 0) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -128,7 +132,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     threads per (chunk, channel) in ``chunk_backward``, each with N / split states, which needs the shuffled
     block reduction; ``prefetch`` steps whose inputs the chunk-parallel forward's output pass loads at a
     time; ``partials``: ``chunk_backward`` stores each warp's dB/dC sums to that warp's slice instead of adding
-    them atomically, see ``Plan.partials``)."""
+    them atomically, see ``Plan.partials``; ``backward_registers``: ``chunk_backward``'s register cap, 0 for none)."""
     wp = warp_runtime.warp()
     scalar = getattr(wp, scalar_name)
     vec = wp.types.vector(length=n, dtype=scalar)
@@ -690,7 +694,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         dD_rows[row] = dD_acc
         dbias_rows[row] = dbias_acc
 
-    @wp.kernel(module="unique", module_options=options)
+    @wp.kernel(module="unique", module_options=options, cuda_max_registers=backward_registers or None)
     def chunk_backward(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
                        use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
                        A: wp.array(dtype=pvec), Bt: wp.array(dtype=pvec), Ct: wp.array(dtype=pvec),
@@ -1023,7 +1027,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
-                  plan.prefetch if plan.parallel else 1, partials)
+                  plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0)
     zeros = u.new_zeros(dim)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
