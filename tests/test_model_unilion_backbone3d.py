@@ -151,3 +151,30 @@ def test_paper_setting():
     assert (model.out_layer.window_shape, model.out_layer.group_size) == ((13, 13, 2), 256)
     assert set(model.drop_path_rates) == {0.2}
     assert [d.generation_ratio for d in model.downs] == [0.2] * 4
+
+
+def test_block_checkpointing_survives_a_recompute_that_changes_feature_values(monkeypatch):
+    """The voxel generation after a block picks voxels by feature value; on CUDA, sums by float atomics (the
+    reference backend's index_add_) can change those values in the last bits when a checkpointed block is
+    recomputed. The generation must therefore run once, outside the recomputed part: here every selection picks
+    different voxels, and the checkpointed forward + backward still runs and gives every block gradients."""
+    import unilion.model.voxel_generation as generation
+
+    real = generation.select_top_voxels
+    calls = []
+
+    def changing(voxels: ua.SparseVoxels, ratio: float) -> torch.Tensor:
+        calls.append(1)
+        rows = real(voxels, ratio)
+        return rows[: max(0, rows.shape[0] - len(calls))]  # one fewer voxel each call
+
+    monkeypatch.setattr(generation, "select_top_voxels", changing)
+    model = tiny(drop_path=0.0)
+    model.checkpoint_blocks = True
+    voxels = scene([400, 300], seed=5)
+    out = model(voxels)
+    out.features.square().mean().backward()
+    assert len(calls) == model.num_blocks  # the selections are not rerun by the backward
+    for name, p in model.named_parameters():
+        if name.startswith("blocks."):
+            assert p.grad is not None, name
