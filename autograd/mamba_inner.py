@@ -49,7 +49,9 @@ class MambaInnerFn(torch.autograd.Function):
                 x_proj_weight: torch.Tensor, dt_proj_weight: torch.Tensor, A: torch.Tensor, D: torch.Tensor | None,
                 delta_bias: torch.Tensor | None, delta_softplus: bool, reverse: bool, backend: str):
         ordered = xz.flip(1) if reverse else xz
-        u, delta, B, C, z = _scan_inputs(ordered, conv_weight, conv_bias, x_proj_weight, dt_proj_weight, A.shape[1])
+        with torch.autocast(xz.device.type, enabled=False):  # the compute dtype, also under autocast
+            u, delta, B, C, z = _scan_inputs(ordered, conv_weight, conv_bias, x_proj_weight, dt_proj_weight,
+                                             A.shape[1])
         needs_grad = any(ctx.needs_input_grad[:8])
         # detached: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
         A, D, delta_bias = (None if t is None else t.detach() for t in (A, D, delta_bias))
@@ -68,7 +70,7 @@ class MambaInnerFn(torch.autograd.Function):
         leaves = [None if t is None else t.detach().requires_grad_(need)
                   for t, need in zip((xz, conv_weight, conv_bias, x_proj_weight, dt_proj_weight),
                                      ctx.needs_input_grad[:5])]
-        with torch.enable_grad():
+        with torch.enable_grad(), torch.autocast(xz.device.type, enabled=False):
             ordered = leaves[0].flip(1) if reverse else leaves[0]
             u, delta, B, C, z = _scan_inputs(ordered, *leaves[1:], A.shape[1])
         grad_y = grad_y.flip(1) if reverse else grad_y

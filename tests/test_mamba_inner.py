@@ -111,6 +111,19 @@ def test_half_inputs_compute_in_float32():
     torch.testing.assert_close(got.float(), expected, rtol=2e-2, atol=2e-2)
 
 
+def test_autocast_computes_in_float32():
+    """Under autocast the steps before the scan still run in float32 (the scan kernels take float32)."""
+    p = params()
+    xz = make_xz(2, 30)
+    expected = mamba_inner_fn(xz, **p, backend="warp")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = mamba_inner_fn(xz, **p, backend="warp")
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, expected)
+    got.square().sum().backward()
+    assert torch.isfinite(xz.grad).all() and torch.isfinite(p["x_proj_weight"].grad).all()
+
+
 def test_rejects_bad_input():
     p = params()
     xz = make_xz(1, 5)
