@@ -62,7 +62,7 @@ def test_matches_the_composed_ops(backend, reverse, length, device):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
 
 
-@pytest.mark.parametrize("backend_name", ["reference", "warp"])
+@pytest.mark.parametrize("backend_name", ["reference", "warp", "taichi"])
 @pytest.mark.parametrize("reverse,bias", [(False, True), (True, False)])
 def test_gradcheck_float64(backend_name, reverse, bias):
     p = params(torch.float64, seed=2, bias=bias)
