@@ -192,6 +192,22 @@ def _ours(backend: str, features: torch.Tensor, coords: torch.Tensor, weight: to
             f"{backend} fwd+bwd": forward_backward}
 
 
+def _with_bucket_padding(padding: float, calls: dict[str, Callable[[], Any]]) -> dict[str, Callable[[], Any]]:
+    """``calls`` run with ``subm_conv.reference.BUCKET_PADDING = padding``, named "warp[pad P] ..."."""
+    from unilion.kernels.subm_conv import reference
+
+    def wrapped(call: Callable[[], Any]) -> Callable[[], Any]:
+        def run() -> Any:
+            saved, reference.BUCKET_PADDING = reference.BUCKET_PADDING, padding
+            try:
+                return call()
+            finally:
+                reference.BUCKET_PADDING = saved
+        return run
+
+    return {name.replace("warp", f"warp[pad {padding:g}]", 1): wrapped(call) for name, call in calls.items()}
+
+
 def _plain_torch(features: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> dict[str, Callable[[], Any]]:
     """The textbook baseline: index_select -> matmul -> index_add_ per offset, differentiated by autograd."""
     rb = kmap.rulebook
@@ -263,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--voxels", type=int, default=100_000)
     parser.add_argument("--keep", type=float, default=1.0,
                         help="thin the voxels of more samples to this fraction (e.g. 0.35: 4.1 pairs per voxel)")
+    parser.add_argument("--bucket-padding", type=float, nargs="*", default=[],
+                        help="also time the warp backend with the CUDA (gathered) driver's offsets bucketed with "
+                             "this padding (reference.BUCKET_PADDING; 0: equal counts, -1: one offset a bucket)")
     parser.add_argument("--no-spconv", action="store_true")
     parser.add_argument("--no-idle-wait", action="store_true")
     parser.add_argument("--plain-torch", action="store_true",
@@ -286,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     calls: dict[str, Callable[[], Any]] = {}
     for backend in args.backends:
         calls.update(_ours(backend, features, coords, weight, kmap))
+    for padding in args.bucket_padding:
+        calls.update(_with_bucket_padding(padding, _ours("warp", features, coords, weight, kmap)))
     if args.plain_torch:
         calls.update(_plain_torch(features, weight, kmap))
     if not args.no_spconv:

@@ -100,6 +100,50 @@ def test_half_dtypes(backend, device, dtype):
     torch.testing.assert_close(out.double().cpu(), want, rtol=2e-2, atol=2e-2)
 
 
+def test_bucketed_pairs_pad_each_offset_to_its_bucket():
+    """The gathered driver's layout: every real pair once, in its offset's block; blocks of a bucket as long as
+    its longest offset, within BUCKET_PADDING of each real count; padding rows out of every output."""
+    coords, *_ = make_case(500, c_in=4, c_out=4, seed=11, dtype=torch.float32)
+    rulebook = sc.build_kernel_map(coords, SHAPE).rulebook
+    pairs = reference.bucketed_pairs(rulebook)
+    assert reference.bucketed_pairs(rulebook) is pairs  # cached
+    padded, s = pairs.rulebook, rulebook.starts
+    real = {(int(o), i, q) for o in range(len(s) - 1)
+            for i, q in zip(rulebook.in_index[s[o]:s[o + 1]].tolist(), rulebook.out_index[s[o]:s[o + 1]].tolist())}
+    seen = set()
+    for first, block, count, rows in pairs.buckets:
+        for j in range(block, block + count):
+            o = int(pairs.offsets[j])
+            a, end, b = padded.starts[j], padded.cache["valid_ends"][j], padded.starts[j + 1]
+            assert b - a == rows and end - a == s[o + 1] - s[o] >= (1 - reference.BUCKET_PADDING) * rows
+            seen |= {(o, i, q) for i, q in zip(padded.in_index[a:end].tolist(), padded.out_index[a:end].tolist())}
+            assert (padded.out_index[end:b] == -1).all()
+    assert seen == real and int((~pairs.real).sum()) == padded.starts[-1] - s[-1]
+    row_start, rows_csr = reference.output_pairs(padded)
+    assert rows_csr.shape[0] == s[-1] and (padded.out_index[rows_csr.long()] >= 0).all()
+
+
+@pytest.mark.parametrize("max_padding", [-1.0, 0.0])
+def test_bucketed_layout_variants(max_padding, monkeypatch):
+    """One offset a bucket (-1) and equal counts only (0, mirror offsets): no padding; the gathered driver gives
+    the reference's results under each."""
+    monkeypatch.setattr(reference, "BUCKET_PADDING", max_padding)
+    coords, x, w, b = make_case(500, c_in=4, c_out=6, seed=11, dtype=torch.float32)
+    rulebook = sc.build_kernel_map(coords, SHAPE).rulebook
+    pairs = reference.bucketed_pairs(rulebook)
+    assert bool(pairs.real.all()) and pairs.rulebook.starts[-1] == rulebook.starts[-1]
+    singles = len(pairs.buckets) == len(pairs.offsets)
+    assert singles if max_padding < 0 else len(pairs.buckets) <= (len(pairs.offsets) + 1) // 2  # mirror pairs
+    flat, g = w.reshape(27, 4, 6), torch.randn(x.shape[0], 6)
+    torch.testing.assert_close(reference.gathered_forward(x, flat, b, rulebook, reference.torch_gather,
+                                                          reference.torch_sum_pairs),
+                               reference.forward(x, flat, b, rulebook))
+    for got, want in zip(reference.gathered_backward(g, x, flat, rulebook, True, True, reference.torch_gather,
+                                                     reference.torch_sum_pairs),
+                         reference.backward(g, x, flat, rulebook, True, True)):
+        torch.testing.assert_close(got, want)
+
+
 @pytest.mark.parametrize("channels", [(6, 3), (16, 8)], ids=str)  # (16, 8): rows of whole 16-byte vectors
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 def test_drivers_with_every_row_kernel(dtype, channels):
@@ -129,6 +173,8 @@ def test_drivers_with_every_row_kernel(dtype, channels):
             assert torch.equal(got, want_array)
         close(reference.tiled_forward(xd, fd, bd, plan), want)
         close(reference.tiled_forward(gd, reference.transposed_weight(fd), None, plan), want_x)
+    pairs = reference.bucketed_pairs(kmap.rulebook)
+    assert not pairs.real.all() and len(pairs.buckets) < len(pairs.offsets)  # padded buckets run below
     rows = [(reference.torch_gather, reference.torch_sum_pairs),
             (warp_backend.warp_gather, warp_backend.warp_sum_pairs)]
     if dtype == torch.float32:  # Taichi's row kernels take float32 / float64 only

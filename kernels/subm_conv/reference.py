@@ -144,10 +144,12 @@ def _upcast(t: torch.Tensor) -> torch.Tensor:
 # (``transposed_weight``: offset o of the transposed problem is the mirror of o, its weight transposed), so it
 # reuses the forward drivers and their rulebook as it is.
 #
-# - ``gathered_forward`` / ``gathered_backward`` (CUDA): one gather of every pair's input row, one GEMM per
-#   offset, and one deterministic sum of each output's pair rows (``output_pairs``): ~30 launches a pass instead
-#   of ~80 for gather / GEMM / scatter per offset (launches cost ~10 us of host time each), and every output
-#   row written once. Needs buffers of (pairs x channels) elements: 2 for the forward, 3 for the backward.
+# - ``gathered_forward`` / ``gathered_backward`` (CUDA): one gather of every pair's input row, one batched GEMM
+#   per bucket of offsets with similar pair counts (``bucketed_pairs``: blocks padded to the bucket's longest),
+#   and one deterministic sum of each output's pair rows (``output_pairs``): launches cost ~10 us of host time
+#   each, and a GEMM per offset left the CUDA backward bound by the host (6.2 ms wall for 2.1 ms of kernels on an
+#   H100); every output row is written once. Needs buffers of (padded pairs x channels) elements: 2 for the
+#   forward, 3 for the backward.
 # - ``tiled_forward`` (CPU): per tile of output rows, one gather of every offset's input rows, one GEMM per
 #   offset, and the sum over offsets as one sparse (CSR) x dense product into the tile. Scatter-adding offset
 #   by offset re-reads and re-writes every output row once per offset from memory (~15 GB/s on the 2-core
@@ -163,9 +165,11 @@ def torch_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> N
 
 
 def torch_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: Rulebook) -> None:
-    """``PairSum`` by one index_add_ per offset (deterministic: an offset's outputs are distinct)."""
+    """``PairSum`` by one index_add_ per offset (deterministic: an offset's outputs are distinct); a padded
+    layout's padding rows (after each block's ``cache["valid_ends"]``) are left out."""
+    ends = rulebook.cache.get("valid_ends", rulebook.starts[1:])
     for o in range(len(rulebook.starts) - 1):
-        a, b = rulebook.starts[o], rulebook.starts[o + 1]
+        a, b = rulebook.starts[o], ends[o]
         if b > a:
             out.index_add_(0, rulebook.out_index[a:b], product[a:b].to(out.dtype))
 
@@ -173,17 +177,21 @@ def torch_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: Rulebook
 def output_pairs(rulebook: Rulebook) -> tuple[torch.Tensor, torch.Tensor]:
     """Each output's rows in the rulebook's pair list, as CSR: (row_start int32 [N + 1], rows int32 [P]), output
     n's pairs being rows[row_start[n]:row_start[n + 1]] in offset order (the centre has none); cached in
-    ``rulebook.cache``. A row kernel then visits the ~P / N pairs of an output, not all K offsets."""
+    ``rulebook.cache``. A row kernel then visits the ~P / N pairs of an output, not all K offsets. Rows whose
+    out_index is -1 (a padded layout's padding) belong to no output."""
     csr = rulebook.cache.get("output_pairs")
     if csr is None:
         num_pairs, n = rulebook.starts[-1], rulebook.neighbors.shape[1]
         if num_pairs >= 2**31:
             raise ValueError(f"kernel_map: {num_pairs} pairs overflow int32 pair rows")
-        # the pair list is offset-major, so a stable sort by output keeps each output's pairs in offset order
-        rows = torch.argsort(rulebook.out_index, stable=True).to(torch.int32)
         out_index = rulebook.out_index
+        valid = out_index >= 0
+        # the pair list is offset-major, so a stable sort by output keeps each output's pairs in offset order;
+        # padding sorts last and is cut off (its count is known on the host)
+        rows = torch.argsort(torch.where(valid, out_index, n), stable=True).to(torch.int32)
+        rows = rows[:rulebook.cache.get("valid_pairs", num_pairs)]
         counts = torch.zeros(n, dtype=torch.int64, device=out_index.device)
-        counts.index_add_(0, out_index, torch.ones_like(out_index))  # (bincount would sync on CUDA for its size)
+        counts.index_add_(0, out_index.clamp(min=0), valid.long())  # (bincount would sync on CUDA for its size)
         row_start = torch.zeros(n + 1, dtype=torch.int32, device=out_index.device)
         torch.cumsum(counts, 0, out=row_start[1:])
         csr = rulebook.cache["output_pairs"] = (row_start, rows)
@@ -219,19 +227,85 @@ def _largest_offset(rulebook: Rulebook) -> int:
     return max(s[o + 1] - s[o] for o in range(len(s) - 1))
 
 
+BUCKET_PADDING = 0.1  # gathered driver: an offset joins a bucket whose longest block is at most 1 / 0.9 of its own
+#                       (0: equal counts only, e.g. mirror offsets; negative: one offset a bucket)
+
+
+class BucketedPairs(NamedTuple):
+    """The gathered driver's pair layout: the non-empty offsets in buckets of similar pair counts, each offset's
+    block padded to its bucket's longest, so that one batched GEMM serves a bucket (7 instead of 26 GEMMs a pass
+    on the issue's LiDAR workload, at most 2 % padding). ``rulebook``: the padded pair list (``starts`` delimit
+    the padded blocks; padding rows have in_index 0 and out_index -1; ``cache["valid_ends"]`` ends each block's
+    real rows); ``offsets`` int64 [blocks]: each block's offset; ``buckets``: (first row, first block, blocks,
+    rows per block) per bucket, host ints; ``real`` bool [R]: the rows that are pairs, not padding."""
+
+    rulebook: Rulebook
+    offsets: torch.Tensor
+    buckets: tuple[tuple[int, int, int, int], ...]
+    real: torch.Tensor
+
+
+def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> BucketedPairs:
+    """``BucketedPairs`` of a rulebook for ``max_padding`` (default ``BUCKET_PADDING``), built once (a few launches
+    and one small host-to-device copy, whatever the offset count) and cached in ``rulebook.cache``."""
+    max_padding = BUCKET_PADDING if max_padding is None else float(max_padding)
+    key = ("bucketed_pairs", max_padding)
+    found = rulebook.cache.get(key)
+    if found is not None:
+        return found
+    s, device = rulebook.starts, rulebook.in_index.device
+    counts = {o: s[o + 1] - s[o] for o in range(len(s) - 1) if s[o + 1] > s[o]}
+    order = sorted(counts, key=lambda o: (-counts[o], o))
+    buckets, blocks = [], []  # blocks: (padded first row, real first row, pairs, rows, offset)
+    padded_rows, i = 0, 0
+    while i < len(order):
+        rows = counts[order[i]]
+        members = [order[i]] if max_padding < 0 else \
+            [o for o in order[i:] if counts[o] >= (1.0 - max_padding) * rows]
+        buckets.append((padded_rows, len(blocks), len(members), rows))
+        for o in members:
+            blocks.append((padded_rows, s[o], counts[o], rows, o))
+            padded_rows += rows
+        i += len(members)
+    meta = torch.tensor(blocks, dtype=torch.int64).reshape(-1, 5).T.contiguous().to(device)
+    block = torch.repeat_interleave(torch.arange(len(blocks), device=device), meta[3], output_size=padded_rows)
+    local = torch.arange(padded_rows, device=device) - meta[0][block]
+    real = local < meta[2][block]
+    at = torch.where(real, meta[1][block] + local, 0)
+    in_index = torch.where(real, rulebook.in_index[at], 0) if padded_rows else at
+    out_index = torch.where(real, rulebook.out_index[at], -1) if padded_rows else at
+    cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1]}
+    padded = Rulebook(rulebook.neighbors, in_index, out_index, tuple(b[0] for b in blocks) + (padded_rows,), cache)
+    found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real)
+    return found
+
+
+def _bucket_products(gathered: torch.Tensor, weight: torch.Tensor, pairs: BucketedPairs) -> torch.Tensor:
+    """product [R, C_out] in the padded layout: each row times its block's offset's weight, one batched GEMM per
+    bucket (padding rows get whatever their gathered rows give; the sums leave them out)."""
+    c_in, c_out = weight.shape[1:]
+    w = weight.index_select(0, pairs.offsets)  # [blocks, C_in, C_out] in block order
+    product = gathered.new_empty((gathered.shape[0], c_out))
+    for first, block, blocks, rows in pairs.buckets:
+        span = slice(first, first + blocks * rows)
+        torch.bmm(gathered[span].view(blocks, rows, c_in), w[block:block + blocks],
+                  out=product[span].view(blocks, rows, c_out))
+    return product
+
+
 def gathered_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
                      gather: RowGather, sum_pairs: PairSum) -> torch.Tensor:
-    """``forward`` as one gather of all pairs' input rows, a GEMM per offset, one sum per output (see above).
-    features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None -> [N, C_out]."""
+    """``forward`` as one gather of all pairs' input rows (``bucketed_pairs``' layout), a batched GEMM per bucket
+    of offsets, one sum per output (see above). features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None
+    -> [N, C_out]."""
     out = torch.empty((features.shape[0], weight.shape[2]), dtype=accumulation_dtype(features.dtype),
                       device=features.device)
     _centre(features, weight, bias, out)
-    num_pairs = rulebook.starts[-1]
-    if num_pairs:
-        gathered = features.new_empty((num_pairs, features.shape[1]))
-        gather(features, rulebook.in_index, gathered)
-        product = _offset_products(gathered, weight, rulebook)
-        sum_pairs(out, product, rulebook)
+    if rulebook.starts[-1]:
+        pairs = bucketed_pairs(rulebook)
+        gathered = features.new_empty((pairs.rulebook.starts[-1], features.shape[1]))
+        gather(features, pairs.rulebook.in_index, gathered)
+        sum_pairs(out, _bucket_products(gathered, weight, pairs), pairs.rulebook)
     return out.to(features.dtype)
 
 
@@ -242,29 +316,35 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
     also serves the weight gradient: pair (in p, out q) of offset o is the pair (in q, out p) of offset
     K - 1 - o, whose weight gradient sums x[q]^T grad_out[p]."""
     acc = accumulation_dtype(features.dtype)
-    num_offsets, num_pairs = weight.shape[0], rulebook.starts[-1]
+    num_offsets = weight.shape[0]
     transposed = transposed_weight(weight)
+    pairs = bucketed_pairs(rulebook) if rulebook.starts[-1] else None
     g_rows = None
-    if num_pairs:
-        g_rows = grad_out.new_empty((num_pairs, grad_out.shape[1]))
-        gather(grad_out, rulebook.in_index, g_rows)
+    if pairs is not None:
+        g_rows = grad_out.new_empty((pairs.rulebook.starts[-1], grad_out.shape[1]))
+        gather(grad_out, pairs.rulebook.in_index, g_rows)
     grad_x = grad_w = None
     if need_features:
         grad_x = torch.empty(features.shape, dtype=acc, device=features.device)
         _centre(grad_out, transposed, None, grad_x)
-        if num_pairs:
-            sum_pairs(grad_x, _offset_products(g_rows, transposed, rulebook), rulebook)
+        if pairs is not None:
+            sum_pairs(grad_x, _bucket_products(g_rows, transposed, pairs), pairs.rulebook)
         grad_x = grad_x.to(features.dtype)
     if need_weight:
         grad_w = torch.zeros(weight.shape, dtype=acc, device=weight.device)
         grad_w[num_offsets // 2] = (features.T @ grad_out).to(acc)
-        if num_pairs:
-            x_rows = features.new_empty((num_pairs, features.shape[1]))
-            gather(features, rulebook.out_index, x_rows)
-            for o in range(num_offsets):
-                a, b = rulebook.starts[o], rulebook.starts[o + 1]
-                if b > a:
-                    _add_product(grad_w[num_offsets - 1 - o], x_rows[a:b].T, g_rows[a:b])
+        if pairs is not None:
+            c_in, c_out = weight.shape[1:]
+            x_rows = features.new_empty((pairs.rulebook.starts[-1], c_in))
+            # padding rows gather row 0 (any row: their out_index is -1); zeroed, they add nothing to x^T g
+            gather(features, pairs.rulebook.out_index.clamp(min=0), x_rows)
+            x_rows.masked_fill_(~pairs.real[:, None], 0)
+            blocks = features.new_empty((pairs.offsets.shape[0], c_in, c_out))  # each block's x^T g
+            for first, block, count, rows in pairs.buckets:
+                span = slice(first, first + count * rows)
+                torch.bmm(x_rows[span].view(count, rows, c_in).transpose(1, 2), g_rows[span].view(count, rows, c_out),
+                          out=blocks[block:block + count])
+            grad_w.index_copy_(0, num_offsets - 1 - pairs.offsets, blocks.to(acc))
         grad_w = grad_w.to(weight.dtype)
     return grad_x, grad_w
 
@@ -275,16 +355,6 @@ def _add_product(target: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None
         target.addmm_(a, b)
     else:
         target += (a @ b).to(target.dtype)
-
-
-def _offset_products(gathered: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook) -> torch.Tensor:
-    """product [P, C_out]: each pair's gathered row times its offset's weight."""
-    product = gathered.new_empty((gathered.shape[0], weight.shape[2]))
-    for o in range(weight.shape[0]):
-        a, b = rulebook.starts[o], rulebook.starts[o + 1]
-        if b > a:
-            torch.mm(gathered[a:b], weight[o], out=product[a:b])
-    return product
 
 
 class Tile(NamedTuple):
