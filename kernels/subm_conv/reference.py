@@ -233,8 +233,8 @@ BUCKET_PADDING = 0.1  # gathered driver: an offset joins a bucket whose longest 
 
 class BucketedPairs(NamedTuple):
     """The gathered driver's pair layout: the non-empty offsets in buckets of similar pair counts, each offset's
-    block padded to its bucket's longest, so that one batched GEMM serves a bucket (7 instead of 26 GEMMs a pass
-    on the issue's LiDAR workload, at most 2 % padding). ``rulebook``: the padded pair list (``starts`` delimit
+    block padded to its bucket's longest, so that one batched GEMM serves a bucket (6 instead of 26 GEMMs a pass
+    on the issue's LiDAR workload, with 2.5 % padding rows). ``rulebook``: the padded pair list (``starts`` delimit
     the padded blocks; padding rows have in_index 0 and out_index -1; ``cache["valid_ends"]`` ends each block's
     real rows); ``offsets`` int64 [blocks]: each block's offset; ``buckets``: (first row, first block, blocks,
     rows per block) per bucket, host ints; ``real`` bool [R]: the rows that are pairs, not padding."""
