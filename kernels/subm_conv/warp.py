@@ -196,14 +196,25 @@ def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> No
     wc.launch(gather_rows, (index.shape[0], lanes), [src_words, wc.arr(index), lanes, _words(out)[0]], src)
 
 
-def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
-    """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C] (as 16-byte vectors where
-    both are float32 / float64 rows of whole vectors)."""
-    row_start, rows = reference.output_pairs(rulebook)
+def _pair_sum_rows(out: torch.Tensor, product: torch.Tensor) -> tuple[Any, Any, int]:
+    """(out rows, product rows, elements a vector) for ``sum_pair_rows``: 16-byte vectors where both are float32 /
+    float64 rows of whole vectors, float16 product rows as 8-vectors (16 bytes) into float32 8-vectors, else
+    scalars."""
     if out.dtype == product.dtype:
         (out_rows, width), product_rows = wc.row_vectors(out), wc.row_vectors(product)[0]
-    else:
-        out_rows, product_rows, width = wc.arr(out), wc.arr(product), 1
+        return out_rows, product_rows, width
+    rows, channels = out.shape
+    if out.dtype == torch.float32 and product.dtype == torch.float16 and channels % 8 == 0 and channels:
+        return (wc.arr(out.view(rows, channels // 8, 8), wp.types.vector(8, wp.float32)),
+                wc.arr(product.view(product.shape[0], channels // 8, 8), wp.types.vector(8, wp.float16)), 8)
+    return wc.arr(out), wc.arr(product), 1
+
+
+def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
+    """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C], a vector of 16 bytes (or 8
+    float16 into float32) at a time where the rows allow (``_pair_sum_rows``)."""
+    row_start, rows = reference.output_pairs(rulebook)
+    out_rows, product_rows, width = _pair_sum_rows(out, product)
     lanes = wc.channel_lanes(out, out.shape[1] // width)
     wc.launch(sum_pair_rows, (out.shape[0], lanes),
               [product_rows, wc.arr(row_start), wc.arr(rows), lanes, out_rows], out)
