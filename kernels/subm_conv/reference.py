@@ -298,11 +298,12 @@ def gathered_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.T
     """``forward`` as one gather of all pairs' input rows (``bucketed_pairs``' layout), a batched GEMM per bucket
     of offsets, one sum per output (see above). features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None
     -> [N, C_out]."""
+    # the layout first: a new map's small host-to-device copy then finds no GEMM queued before it to wait for
+    pairs = bucketed_pairs(rulebook) if rulebook.starts[-1] else None
     out = torch.empty((features.shape[0], weight.shape[2]), dtype=accumulation_dtype(features.dtype),
                       device=features.device)
     _centre(features, weight, bias, out)
-    if rulebook.starts[-1]:
-        pairs = bucketed_pairs(rulebook)
+    if pairs is not None:
         gathered = features.new_empty((pairs.rulebook.starts[-1], features.shape[1]))
         gather(features, pairs.rulebook.in_index, gathered)
         sum_pairs(out, _bucket_products(gathered, weight, pairs), pairs.rulebook)
