@@ -93,8 +93,8 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     """The rulebook of ``coords`` int32 [N, 4] (b, z, y, x), unique, inside ``spatial_shape`` (Z, Y, X).
 
     kernel_size / dilation: an int or (kz, ky, kx); kernel sizes must be odd. Raises ``ValueError`` on
-    duplicated coords or coords outside the grid. Three host synchronisations: the bounds check, the duplicate
-    count, the pair counts.
+    duplicated coords or coords outside the grid. Two host synchronisations: the bounds check, and the duplicate
+    count with the pair counts.
     """
     checks.tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
     if coords.shape[1] != 4:
@@ -108,13 +108,13 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
         if bool(((coords < 0).any(1) | (coords[:, 1:] >= upper).any(1)).any()):  # one host sync
             raise ValueError(f"coords: expected batch >= 0 and (z, y, x) inside spatial_shape {shape}")
     table, duplicates = kernel("subm_conv", "neighbors", current_backend(backend))(coords, shape, size, dil)
-    if duplicates:
-        raise ValueError(f"coords: {duplicates} voxel(s) repeat another voxel's (batch, z, y, x); submanifold "
-                         f"convolution needs unique sites (merge duplicates first)")
     centre = table.shape[0] // 2
     valid = table >= 0
     valid[centre] = False
-    counts = valid.sum(1).tolist()
+    duplicates, *counts = torch.cat((duplicates, valid.sum(1))).tolist()  # one host sync for both
+    if duplicates:
+        raise ValueError(f"coords: {duplicates} voxel(s) repeat another voxel's (batch, z, y, x); submanifold "
+                         f"convolution needs unique sites (merge duplicates first)")
     starts = [0]
     for c in counts:
         starts.append(starts[-1] + c)

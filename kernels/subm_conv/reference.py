@@ -60,17 +60,18 @@ def kernel_offsets(kernel_size: Int3, dilation: Int3) -> list[Int3]:
 
 
 def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3
-              ) -> tuple[torch.Tensor, int]:
-    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords).
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords: an int64 [1]
+    tensor on coords' device, read by the caller with its other counts).
 
     Sorted keys and a binary search per (offset, voxel)."""
     n = coords.shape[0]
     offsets = kernel_offsets(kernel_size, dilation)
     table = torch.full((len(offsets), n), -1, dtype=torch.int32, device=coords.device)
     if n == 0:
-        return table, 0
+        return table, torch.zeros(1, dtype=torch.int64, device=coords.device)
     sorted_keys, order = linear_keys(coords, spatial_shape).sort()
-    duplicates = int((sorted_keys[1:] == sorted_keys[:-1]).sum())
+    duplicates = (sorted_keys[1:] == sorted_keys[:-1]).sum().reshape(1)
     c = coords.long()
     upper = torch.tensor(spatial_shape, device=coords.device)
     for o, displacement in enumerate(offsets):

@@ -79,13 +79,14 @@ def _identity_row(neighbors: ti.types.ndarray(dtype=ti.i32, ndim=2), row: ti.i32
 
 
 def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3
-              ) -> tuple[torch.Tensor, int]:
-    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords)."""
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords: an int64 [1]
+    tensor on coords' device, read by the caller with its other counts)."""
     n = coords.shape[0]
     num_offsets = kernel_size[0] * kernel_size[1] * kernel_size[2]
     table = torch.full((num_offsets, n), -1, dtype=torch.int32, device=coords.device)
     if n == 0:
-        return table, 0
+        return table, torch.zeros(1, dtype=torch.int64, device=coords.device)
     coords = coords.contiguous()
     keys = torch.empty(n, dtype=torch.int64, device=coords.device)
     with taichi_runtime.on_device(coords):
@@ -98,7 +99,7 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
         _identity_row(table, num_offsets // 2)
         if num_offsets > 1:
             _lookup(coords, sorted_keys, order, table, *spatial_shape, *kernel_size, *dilation)
-    return table, int(repeats[0])
+    return table, repeats
 
 
 # Rows -------------------------------------------------------------------------------------------------------

@@ -111,14 +111,15 @@ def identity_row(row: int, neighbors: wp.array2d(dtype=wp.int32)):
 
 
 def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3
-              ) -> tuple[torch.Tensor, int]:
-    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords)."""
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords: an int64 [1]
+    tensor on coords' device, read by the caller with its other counts)."""
     n = coords.shape[0]
     num_offsets = kernel_size[0] * kernel_size[1] * kernel_size[2]
     device = coords.device
     table_out = torch.full((num_offsets, n), -1, dtype=torch.int32, device=device)
     if n == 0:
-        return table_out, 0
+        return table_out, torch.zeros(1, dtype=torch.int64, device=device)
     coords = coords.contiguous()
     z_size, y_size, x_size = spatial_shape
     keys = torch.empty(n, dtype=torch.int64, device=device)
@@ -149,7 +150,7 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
             lookup(0, n)
         else:
             cpu_parallel(lookup, n)
-    return table_out, int(duplicates.item())
+    return table_out, duplicates.long()
 
 
 # Rows -------------------------------------------------------------------------------------------------------
