@@ -405,6 +405,22 @@ def test_empty_sequence_or_batch(backend, shape):
     assert u.grad.shape == shape
 
 
+def test_backward_register_cap_reaches_the_cuda_kernel():
+    """``Plan.backward_registers`` becomes chunk_backward's ``cuda_max_registers`` (checked without a GPU: the
+    kernels are built, not compiled); 0 leaves it to the compiler."""
+    from unilion.kernels.selective_scan import warp
+
+    def options(registers: int) -> dict:
+        plan = dataclasses.replace(warp.Plan.for_device(torch.device("cuda")), backward_registers=registers)
+        ks = warp._kernels(16, "float32", True, True, True, plan.chunk, plan.sub, plan.fast_math, True,
+                           plan.keep_starts, plan.by_state, plan.shuffle, plan.split, plan.prefetch, plan.partials,
+                           plan.backward_registers)
+        return ks.chunk_backward.options
+
+    assert options(96).get("cuda_max_registers") == 96
+    assert options(0).get("cuda_max_registers") is None
+
+
 @pytest.mark.parametrize("options,message", [(dict(chunk=64, sub=3), "multiple of sub"),
                                              (dict(split=3), "split must be"), (dict(prefetch=0), "prefetch must"),
                                              (dict(prefetch=17), "prefetch must"),
