@@ -1028,7 +1028,7 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
                   plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0)
-    zeros = u.new_zeros(dim)
+    zeros = u.new_zeros(dim) if D is None or delta_bias is None else None  # a launch saved when both are given
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
     bt, ct = B.transpose(-1, -2).contiguous(), C.transpose(-1, -2).contiguous()
