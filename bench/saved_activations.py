@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import time
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -29,6 +31,24 @@ def random_voxels(count: int, spatial_shape: tuple[int, int, int], dim: int, see
     return SparseVoxels(features, coords, spatial_shape, 1)
 
 
+@contextlib.contextmanager
+def saved_bytes(part: Callable[[], str] = lambda: "all") -> Iterator[collections.Counter[str]]:
+    """{part: bytes} of the tensors autograd saves inside the block (each storage counted once), filed under
+    ``part()`` as it reads when a storage is first saved."""
+    seen: set[int] = set()
+    by_part: collections.Counter[str] = collections.Counter()
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in seen:
+            seen.add(storage.data_ptr())
+            by_part[part()] += storage.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        yield by_part
+
+
 def saved_bytes_by_part(module: torch.nn.Module, voxels: SparseVoxels) -> tuple[dict[str, int], SparseVoxels]:
     """{part: bytes} of one forward (part: the outermost ``blocks.i`` / ``downs.i`` child running, else the
     class name of the innermost module), and the output."""
@@ -44,18 +64,11 @@ def saved_bytes_by_part(module: torch.nn.Module, voxels: SparseVoxels) -> tuple[
     for mod in names:
         mod.register_forward_pre_hook(enter)
         mod.register_forward_hook(leave)
-    seen: set[int] = set()
-    by_part: collections.Counter[str] = collections.Counter()
+    def part() -> str:
+        top = next((n for n in stack if n.count(".") == 1 and n.split(".")[0] in ("blocks", "downs")), None)
+        return top or (stack[-1] if stack else "input") or "backbone3d"
 
-    def pack(t: torch.Tensor) -> torch.Tensor:
-        storage = t.untyped_storage()
-        if storage.data_ptr() not in seen:
-            seen.add(storage.data_ptr())
-            top = next((n for n in stack if n.count(".") == 1 and n.split(".")[0] in ("blocks", "downs")), None)
-            by_part[top or (stack[-1] if stack else "input") or "backbone3d"] += storage.nbytes()
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+    with saved_bytes(part) as by_part:
         out = module(voxels)
     return dict(by_part), out
 

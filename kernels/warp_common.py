@@ -164,6 +164,22 @@ def linear_keys(coords: wp.array2d(dtype=wp.int32), scale_xyz: wp.vec3l, shape_x
     keys[i] = ((b * shape_xyz[2] + z) * shape_xyz[1] + y) * shape_xyz[0] + x
 
 
+@wp.kernel
+def sum_segment_rows(src: wp.array2d(dtype=Any), starts: wp.array(dtype=Any), order: wp.array(dtype=Any),
+                     lanes: int, out: wp.array2d(dtype=Any)):
+    """Thread (s, lane): out[s] += src[order[i]] for i in [starts[s], starts[s + 1]), in that order and converted to
+    out's type (int32 or int64 indices). Each output row is summed by its own threads: no atomics, the same sums
+    on every run."""
+    seg, lane = wp.tid()
+    first = wp.int32(starts[seg])
+    last = wp.int32(starts[seg + 1])
+    for c in range(lane, out.shape[1], lanes):
+        total = out[seg, c]
+        for i in range(first, last):
+            total = total + type(total)(src[wp.int32(order[i]), c])
+        out[seg, c] = total
+
+
 def launch(kernel: Any, dim: int, inputs: list[Any], like: torch.Tensor) -> None:
     """Launch on ``like``'s device and current stream (skipped for an empty launch)."""
     if dim == 0:

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from unilion.autograd.mamba_inner import mamba_inner_fn
+from unilion.bench import saved_activations
 from unilion.autograd.selective_scan import selective_scan_fn
 
 D_INNER, N, RANK, WIDTH = 8, 4, 2, 4
@@ -83,20 +84,12 @@ def test_keeps_only_xz_and_chunk_states_for_the_backward():
     tokens = xz.shape[0] * xz.shape[1]
 
     def saved_bytes(fn) -> int:
-        seen: dict[int, int] = {}
-
-        def pack(t: torch.Tensor) -> torch.Tensor:
-            storage = t.untyped_storage()
-            seen[storage.data_ptr()] = storage.nbytes()
-            return t
-
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        with saved_activations.saved_bytes() as counts:
             fn()
-        return sum(seen.values())
+        return sum(counts.values())
 
     fused = saved_bytes(lambda: mamba_inner_fn(xz, **p, backend="warp"))
     separate = saved_bytes(lambda: composed(xz, p, False, "warp"))
-    print(f"saved bytes per token: fused {fused / tokens:.0f}, composed {separate / tokens:.0f}")
     per_token = 2 * D_INNER * 4
     assert fused - xz.untyped_storage().nbytes() < 0.25 * per_token * tokens  # chunk states and weights only
     assert separate - fused > 1.4 * per_token * tokens

@@ -2,8 +2,9 @@
 
 Row kernels launch as (rows, lanes): lane t handles channels t, t + lanes, ... (see
 ``warp_common.channel_lanes``). Sums on CUDA gather each segment's rows in row order
-(``warp_common.SORTED_GROUPING``: deterministic); on the CPU (one thread) atomic adds run in that order anyway. Conventions as in the reference: negative index
-rows are skipped, empty segments give 0, max's argmax is the lowest row attaining the maximum.
+(``warp_common.SORTED_GROUPING``: deterministic); on the CPU (one thread) atomic adds run in that order anyway.
+Conventions as in the reference: negative index rows are skipped, empty segments give 0, max's argmax is the
+lowest row attaining the maximum.
 """
 
 from __future__ import annotations
@@ -26,21 +27,6 @@ def add_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes:
         s = wp.int32(seg)
         for c in range(lane, src.shape[1], lanes):
             wp.atomic_add(out, s, c, src[row, c])
-
-
-@wp.kernel
-def sum_sorted_rows(src: wp.array2d(dtype=Any), order: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.int64),
-                    lanes: int, out: wp.array2d(dtype=Any)):
-    """Segment s adds its rows order[starts[s]:starts[s + 1]] (ascending) into its zeroed row: no atomics, the
-    same order on every run (and as the CPU's one-thread atomics)."""
-    seg, lane = wp.tid()
-    first = wp.int32(starts[seg])
-    last = wp.int32(starts[seg + 1])
-    for c in range(lane, out.shape[1], lanes):
-        total = out[seg, c]
-        for i in range(first, last):
-            total = total + src[wp.int32(order[i]), c]
-        out[seg, c] = total
 
 
 @wp.kernel
@@ -130,8 +116,8 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
             out_vectors = wc.row_vectors(out)[0]
             if src.device.type in wc.SORTED_GROUPING:
                 order, starts = wc.segment_order(index, num_segments)
-                wc.launch(sum_sorted_rows, (num_segments, vector_lanes),
-                          [src_vectors, wc.arr(order), wc.arr(starts), vector_lanes, out_vectors], src)
+                wc.launch(wc.sum_segment_rows, (num_segments, vector_lanes),
+                          [src_vectors, wc.arr(starts), wc.arr(order), vector_lanes, out_vectors], src)
             else:
                 wc.launch(add_rows, (rows, vector_lanes), [src_vectors, a_index, vector_lanes, out_vectors], src)
         if reduce == "sum":

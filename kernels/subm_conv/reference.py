@@ -238,12 +238,14 @@ class BucketedPairs(NamedTuple):
     on the issue's LiDAR workload, with 2.5 % padding rows). ``rulebook``: the padded pair list (``starts`` delimit
     the padded blocks; padding rows have in_index 0 and out_index -1; ``cache["valid_ends"]`` ends each block's
     real rows); ``offsets`` int64 [blocks]: each block's offset; ``buckets``: (first row, first block, blocks,
-    rows per block) per bucket, host ints; ``real`` bool [R]: the rows that are pairs, not padding."""
+    rows per block) per bucket, host ints; ``real`` bool [R]: the rows that are pairs, not padding;
+    ``out_rows`` int64 [R]: out_index with padding at row 0, a gather index (padding rows are zeroed after it)."""
 
     rulebook: Rulebook
     offsets: torch.Tensor
     buckets: tuple[tuple[int, int, int, int], ...]
     real: torch.Tensor
+    out_rows: torch.Tensor
 
 
 def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> BucketedPairs:
@@ -273,11 +275,13 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
     local = torch.arange(padded_rows, device=device) - meta[0][block]
     real = local < meta[2][block]
     at = torch.where(real, meta[1][block] + local, 0)
+    outputs = rulebook.out_index[at] if padded_rows else at
     in_index = torch.where(real, rulebook.in_index[at], 0) if padded_rows else at
-    out_index = torch.where(real, rulebook.out_index[at], -1) if padded_rows else at
+    out_index = torch.where(real, outputs, -1) if padded_rows else at
+    out_rows = torch.where(real, outputs, 0) if padded_rows else at
     cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1]}
     padded = Rulebook(rulebook.neighbors, in_index, out_index, tuple(b[0] for b in blocks) + (padded_rows,), cache)
-    found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real)
+    found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real, out_rows)
     return found
 
 
@@ -338,8 +342,8 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
         if pairs is not None:
             c_in, c_out = weight.shape[1:]
             x_rows = features.new_empty((pairs.rulebook.starts[-1], c_in))
-            # padding rows gather row 0 (any row: their out_index is -1); zeroed, they add nothing to x^T g
-            gather(features, pairs.rulebook.out_index.clamp(min=0), x_rows)
+            # padding rows gather row 0 (any row); zeroed, they add nothing to x^T g
+            gather(features, pairs.out_rows, x_rows)
             x_rows.masked_fill_(~pairs.real[:, None], 0)
             blocks = features.new_empty((pairs.offsets.shape[0], c_in, c_out))  # each block's x^T g
             for first, block, count, rows in pairs.buckets:

@@ -164,21 +164,6 @@ def gather_rows(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lan
         out[row, c] = src[s, c]
 
 
-@wp.kernel
-def sum_pair_rows(product: wp.array2d(dtype=Any), row_start: wp.array(dtype=wp.int32),
-                  rows: wp.array(dtype=wp.int32), lanes: int, out: wp.array2d(dtype=Any)):
-    """out[n] += product[rows[i]] over output n's pairs i (``reference.output_pairs``, converted to out's dtype):
-    each output is summed by its own threads, in offset order (deterministic, no atomics)."""
-    n, lane = wp.tid()
-    first = row_start[n]
-    last = row_start[n + 1]
-    for c in range(lane, out.shape[1], lanes):
-        total = out[n, c]
-        for i in range(first, last):
-            total = total + type(total)(product[rows[i], c])
-        out[n, c] = total
-
-
 def _words(tensor: torch.Tensor) -> tuple[Any, int]:
     """A contiguous [R, C] tensor of any dtype as a Warp [R, w] array of 16-byte words (int32 4-vectors), and w;
     or as itself (one element a word) where its rows are not whole words."""
@@ -198,7 +183,7 @@ def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> No
 
 
 def _pair_sum_rows(out: torch.Tensor, product: torch.Tensor) -> tuple[Any, Any, int]:
-    """(out rows, product rows, elements a vector) for ``sum_pair_rows``: 16-byte vectors where both are float32 /
+    """(out rows, product rows, elements a vector) for the pair sums: 16-byte vectors where both are float32 /
     float64 rows of whole vectors, float16 product rows as 8-vectors (16 bytes) into float32 8-vectors, else
     scalars."""
     if out.dtype == product.dtype:
@@ -217,7 +202,7 @@ def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference
     row_start, rows = reference.output_pairs(rulebook)
     out_rows, product_rows, width = _pair_sum_rows(out, product)
     lanes = wc.channel_lanes(out, out.shape[1] // width)
-    wc.launch(sum_pair_rows, (out.shape[0], lanes),
+    wc.launch(wc.sum_segment_rows, (out.shape[0], lanes),
               [product_rows, wc.arr(row_start), wc.arr(rows), lanes, out_rows], out)
 
 
