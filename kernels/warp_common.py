@@ -3,6 +3,7 @@ keys, row gathers and small launch helpers."""
 
 from __future__ import annotations
 
+import concurrent.futures
 from typing import Any
 
 import torch
@@ -185,6 +186,53 @@ def launch(kernel: Any, dim: int, inputs: list[Any], like: torch.Tensor) -> None
     if dim == 0:
         return
     warp_runtime.launch(kernel, dim, inputs, like)
+
+
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like: torch.Tensor) -> None:
+    """Launch ``kernel`` once per (dim, inputs), concurrently on a small thread pool when there are several."""
+    global _pool
+    if not launches:
+        return
+    if len(launches) == 1:
+        launch(kernel, *launches[0], like)
+        return
+    device = warp_runtime.device_of(like)
+    wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
+                                                      thread_name_prefix="unilion-warp-shards")
+    futures = [_pool.submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
+    for future in futures:
+        future.result()
+
+
+def launch_sharded(kernel: Any, items: int, lanes: int, inputs: list[Any], like: torch.Tensor,
+                   grain: int = 1024) -> None:
+    """Launch a per-item kernel (its first input: the offset of the launch's first item) over (items, lanes).
+
+    On the CPU, where Warp runs a launch on one thread (releasing the GIL), the items are cut into contiguous
+    shards of at least ``grain`` items, one per torch thread, launched concurrently; such kernels must write
+    only their own items' outputs. CUDA takes one launch."""
+    shards = 1 if like.device.type == "cuda" else max(1, min(torch.get_num_threads(), items // grain))
+    bounds = [items * i // shards for i in range(shards + 1)]
+    _concurrently(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo],
+                  like)
+
+
+@wp.kernel
+def group_rows(index: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.int32), filled: wp.array(dtype=wp.int32),
+               order: wp.array(dtype=wp.int32)):
+    """Rows grouped by segment (a counting sort): order[starts[s] ...] lists segment s's rows (index >= 0).
+
+    In row order on the CPU (one thread), in atomic order on CUDA."""
+    row = wp.tid()
+    seg = index[row]
+    if seg >= wp.int64(0):
+        s = wp.int32(seg)
+        order[starts[s] + wp.atomic_add(filled, s, 1)] = row
 
 
 def exclusive_scan(values: torch.Tensor, total: bool = True) -> tuple[torch.Tensor, int | None]:

@@ -18,14 +18,12 @@ CPU results do not depend on the shard count; CUDA sums in the same order.
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
-import concurrent.futures
 import functools
 from typing import Any
 
 import torch
 
 from unilion.kernels import warp_common as wc
-from unilion.kernels import warp_runtime
 from unilion.kernels.camera_lift.reference import MIN_DEPTH, LiftGrid
 from unilion.kernels.hash_unique.warp import unique_keys
 
@@ -281,53 +279,6 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
     return sum_candidates, backward
 
 
-_pool: concurrent.futures.ThreadPoolExecutor | None = None
-
-
-def _shards(like: torch.Tensor, work: int, grain: int) -> int:
-    """Concurrent launches for ``work`` items, at least ``grain`` a shard: Warp runs a CPU launch on one thread
-    (releasing the GIL), so on the CPU a launch is cut into one shard per torch thread; CUDA takes one launch."""
-    return 1 if like.device.type == "cuda" else max(1, min(torch.get_num_threads(), work // grain))
-
-
-def _run(kernel: Any, launches: list[tuple[tuple[int, int], list[Any]]], like: torch.Tensor) -> None:
-    """Launch ``kernel`` once per (dim, inputs), concurrently on a small thread pool when there are several."""
-    global _pool
-    if len(launches) == 1:
-        wc.launch(kernel, *launches[0], like)
-        return
-    device = warp_runtime.device_of(like)
-    wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
-    if _pool is None:
-        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
-                                                      thread_name_prefix="unilion-camera-lift")
-    futures = [_pool.submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
-    for future in futures:
-        future.result()
-
-
-def _launch_pixels(kernel: Any, pixels: int, lanes: int, inputs: list[Any], like: torch.Tensor,
-                   grain: int = 1024) -> None:
-    """Launch a per-pixel kernel (first input: the pixel offset) over (pixels, lanes), in contiguous shards of
-    pixels (at least ``grain`` a shard) on the CPU; such kernels write only their own pixels' outputs."""
-    shards = _shards(like, pixels, grain)
-    bounds = [pixels * i // shards for i in range(shards + 1)]
-    _run(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:])], like)
-
-
-@wp.kernel
-def group_by_voxel(inverse: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.int32),
-                   filled: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32)):
-    """Candidates grouped by voxel (a counting sort): order[starts[v] ...] lists voxel v's candidates.
-
-    In candidate order on the CPU (one thread), in atomic order on CUDA."""
-    q = wp.tid()
-    voxel = inverse[q]
-    if voxel >= wp.int64(0):
-        v = wp.int32(voxel)
-        order[starts[v] + wp.atomic_add(filled, v, 1)] = q
-
-
 def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
     """A contiguous [R, C] float tensor as a Warp [R, C / w] array of w-vectors, and w.
 
@@ -360,7 +311,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     tiles = depth_probs.view(batch * cams, depth_bins, hw // lanes, lanes).permute(0, 2, 1, 3)  # a view
     bits = tiles.view(torch.int32) if packed else torch.empty((0, 0, 0, lanes), dtype=torch.int32, device=device)
     kernel = _candidates_kernel(grid.k, _scalar_name(rows.dtype), lanes, packed)
-    _launch_pixels(kernel, batch * cams * hw // lanes, 1,
+    wc.launch_sharded(kernel, batch * cams * hw // lanes, 1,
                    [wc.karg(bits, wp.types.vector(length=lanes, dtype=wp.int32)), wc.karg(tiles),
                     bin_bits(depth_bins), wc.karg(params), cams, width, wp.vec2d(*grid.pixel_step),
                     wp.vec2d(grid.depth_start, grid.depth_step), wp.vec3d(*grid.range_min),
@@ -377,16 +328,16 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
         # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels
         if device.type in wc.SORTED_GROUPING:  # valid candidates first, by voxel, in candidate order
             order, starts = (t.to(torch.int32) for t in wc.segment_order(inverse, m))
-        else:  # group_by_voxel's atomics: in candidate order on the CPU's one thread
+        else:  # group_rows' atomics: in candidate order on the CPU's one thread
             starts, _ = wc.exclusive_scan(counts, total=False)  # no sync: the valid candidates fit in keys' length
             order = torch.empty(keys.shape[0], dtype=torch.int32, device=device)
             filled = torch.zeros(m, dtype=torch.int32, device=device)
-            wc.launch(group_by_voxel, keys.shape[0],
+            wc.launch(wc.group_rows, keys.shape[0],
                       [wc.karg(inverse), wc.karg(starts), wc.karg(filled), wc.karg(order)], rows)
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
         summed, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
-        _launch_pixels(summed, m, lanes, [wc.karg(order), wc.karg(starts), wc.karg(counts), row_vectors,
+        wc.launch_sharded(summed, m, lanes, [wc.karg(order), wc.karg(starts), wc.karg(counts), row_vectors,
                                           wc.karg(weights), lanes, _rows(out)[0]], rows)
     return coords, out, inverse, bins, weights
 
@@ -404,7 +355,7 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
     row_vectors, width_v = _rows(rows)
     lanes = wc.channel_lanes(rows, channels // width_v)
     _, backward = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
-    _launch_pixels(backward, pixels, lanes,
+    wc.launch_sharded(backward, pixels, lanes,
                    [_rows(grad_out)[0], row_vectors, wc.karg(inverse), wc.karg(bins), wc.karg(weights), lanes,
                     probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),
                     _rows(grad_rows if need_rows else rows[:0])[0],

@@ -3,12 +3,17 @@
 Row kernels launch as (rows, lanes): lane t handles channels t, t + lanes, ... (see
 ``warp_common.channel_lanes``). Sums on CUDA gather each segment's rows in row order
 (``warp_common.SORTED_GROUPING``: deterministic); on the CPU (one thread) atomic adds run in that order anyway.
+Max on CUDA: atomic max, then atomic min of the rows attaining it. Max on the CPU: the rows grouped by segment (a
+counting sort in row order), then one thread per segment walks its rows in ascending order over rows of 64-byte
+vectors (the compiler vectorises the compare-and-keep), the segments split over concurrent launches: about 10x
+the atomic kernels' speed there, whose scalar loops do not vectorise.
 Conventions as in the reference: negative index rows are skipped, empty segments give 0, max's argmax is the
 lowest row attaining the maximum.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -101,6 +106,70 @@ def scatter_to_argmax_kernel(grad_out: wp.array2d(dtype=Any), argmax: wp.array2d
             grad_src[wp.int32(row), c] = grad_out[seg, c]
 
 
+@functools.cache
+def _cpu_max_kernel(width: int, scalar_name: str) -> Any:
+    """Per-segment max and argmax over rows of ``width``-vectors of ``scalar_name`` (CPU)."""
+    scalar = getattr(wp, scalar_name)
+    row_t = wp.types.vector(length=width, dtype=scalar)
+    arg_t = wp.types.vector(length=width, dtype=wp.int64)
+    options = {"enable_backward": False, "max_unroll": max(16, width),
+               "cpu_compiler_flags": "-march=native -mprefer-vector-width=512"}
+
+    @wp.kernel(module="unique", module_options=options)
+    def max_segments(first: int, src: wp.array2d(dtype=row_t), starts: wp.array(dtype=wp.int32),
+                     order: wp.array(dtype=wp.int32), out: wp.array2d(dtype=row_t), argmax: wp.array2d(dtype=arg_t)):
+        # segment s's rows order[starts[s]:starts[s + 1]] ascend, so a strict > keeps the lowest row of a tie
+        s = wp.tid() + first
+        a = starts[s]
+        b = starts[s + 1]
+        for c in range(out.shape[1]):
+            if a == b:
+                out[s, c] = row_t()
+                argmax[s, c] = arg_t(wp.int64(-1))
+            else:
+                row = order[a]
+                best = src[row, c]
+                arg = arg_t(wp.int64(row))
+                i = a + 1
+                while i < b:
+                    row = order[i]
+                    v = src[row, c]
+                    for j in range(width):
+                        if v[j] > best[j]:
+                            best[j] = v[j]
+                            arg[j] = wp.int64(row)
+                    i += 1
+                out[s, c] = best
+                argmax[s, c] = arg
+
+    return max_segments
+
+
+def _cpu_segment_max(src: torch.Tensor, index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``segment_reduce(..., "max")`` on the CPU: (out [M, C], argmax int64 [M, C])."""
+    rows, channels = src.shape
+    counts = torch.zeros(num_segments + 1, dtype=torch.int32)  # one more: starts[M] = the rows counted
+    wc.launch(count_rows, rows, [wc.arr(index), wc.arr(counts)], src)
+    starts, _ = wc.exclusive_scan(counts, total=False)
+    order = torch.empty(rows, dtype=torch.int32)
+    filled = torch.zeros(num_segments, dtype=torch.int32)
+    wc.launch(wc.group_rows, rows, [wc.karg(index), wc.karg(starts), wc.karg(filled), wc.karg(order)], src)
+    width = 64 // src.element_size()
+    while channels % width:
+        width //= 2
+    kernel = _cpu_max_kernel(width, "float64" if src.dtype == torch.float64 else "float32")
+    row_t = wp.types.vector(length=width, dtype=wp.float64 if src.dtype == torch.float64 else wp.float32)
+    out = torch.empty((num_segments, channels), dtype=src.dtype)
+    argmax = torch.empty((num_segments, channels), dtype=torch.int64)
+    vectors = channels // width
+    wc.launch_sharded(kernel, num_segments, 1,
+                      [wc.karg(src.view(rows, vectors, width), row_t), wc.karg(starts), wc.karg(order),
+                       wc.karg(out.view(num_segments, vectors, width), row_t),
+                       wc.karg(argmax.view(num_segments, vectors, width), wp.types.vector(length=width, dtype=wp.int64))],
+                      src, grain=256)
+    return out, argmax
+
+
 def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, reduce: str
                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """src float [P, C], index int64 [P] in [-1, M) -> (out [M, C], aux); see the reference."""
@@ -128,6 +197,8 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
             wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
         return out, counts
     if reduce == "max":
+        if src.device.type == "cpu" and go and num_segments:
+            return _cpu_segment_max(src, index, num_segments)
         out = torch.full((num_segments, channels), float("-inf"), dtype=src.dtype, device=src.device)
         argmax = torch.full((num_segments, channels), rows, dtype=torch.int64, device=src.device)
         if go:
