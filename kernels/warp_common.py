@@ -200,6 +200,8 @@ def _concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like: torc
         launch(kernel, *launches[0], like)
         return
     device = warp_runtime.device_of(like)
+    if kernel.is_generic:  # resolve the overload here: the threads would each add it to the module, racing
+        kernel = kernel.add_overload(kernel.infer_argument_types(launches[0][1]))
     wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
     if _pool is None:
         _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
@@ -292,15 +294,18 @@ def channel_lanes(tensor: torch.Tensor, channels: int) -> int:
     return max(1, min(channels, 256)) if tensor.device.type == "cuda" else 1
 
 
-def row_vectors(tensor: torch.Tensor) -> tuple[Any, int]:
+def row_vectors(tensor: torch.Tensor, vector_bytes: int = 16) -> tuple[Any, int]:
     """View a contiguous float [R, C] tensor as a Warp [R, C / k] array of k-vectors, and k.
 
-    Row copies and sums then move 16 bytes per element (vec4 float32 / vec2 float64) where C allows,
-    which is what makes them memory-bound rather than loop-bound on the single-threaded Warp CPU path.
+    Row copies and sums then move ``vector_bytes`` per element (16: vec4 float32 / vec2 float64; more is halved
+    down to 16 where C needs it) where C allows, else scalars, which is what makes them memory-bound rather than
+    loop-bound on the single-threaded Warp CPU path.
     """
     rows, channels = tensor.shape
-    width = 16 // tensor.element_size()
+    width, narrowest = vector_bytes // tensor.element_size(), 16 // tensor.element_size()
+    while width > narrowest and channels % width:
+        width //= 2
     if width > 1 and channels % width == 0:
-        vector = {4: wp.vec4, 2: wp.vec2d}[width]
-        return arr(tensor.view(rows, channels // width, width), vector), width
+        scalar = wp.float64 if tensor.dtype == torch.float64 else wp.float32
+        return arr(tensor.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
     return arr(tensor), 1

@@ -16,7 +16,8 @@ def make(rows, segments, channels, seed, dtype=torch.float64, device="cpu", skip
 
 
 @pytest.mark.parametrize("reduce", REDUCTIONS)
-@pytest.mark.parametrize("shape", [(0, 4, 3), (1, 1, 1), (200, 13, 5), (3000, 700, 16), (50, 0, 2), (40, 8, 0)])
+@pytest.mark.parametrize("shape", [(0, 4, 3), (1, 1, 1), (200, 13, 5), (3000, 700, 16), (50, 0, 2), (40, 8, 0),
+                                   (20000, 3000, 24)])  # the last: Warp's CPU row kernels in concurrent shards
 def test_forward_and_backward_match_reference(backend, device, reduce, shape):
     rows, segments, channels = shape
     src, index = make(rows, segments, channels, seed=rows, dtype=torch.float32, device=device)

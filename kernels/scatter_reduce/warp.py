@@ -85,14 +85,19 @@ def divide_rows(counts: wp.array(dtype=Any), lanes: int, out: wp.array2d(dtype=A
 
 
 @wp.kernel
-def gather_rows_kernel(src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
+def gather_rows_kernel(first: int, src: wp.array2d(dtype=Any), index: wp.array(dtype=wp.int64), lanes: int,
                        out: wp.array2d(dtype=Any)):
+    # every output row is written (zeros where index < 0): the output needs no zero fill first
     row, lane = wp.tid()
+    row += first
     j = index[row]
     if j >= wp.int64(0):
         s = wp.int32(j)
         for c in range(lane, out.shape[1], lanes):
             out[row, c] = src[s, c]
+    else:
+        for c in range(lane, out.shape[1], lanes):
+            out[row, c] = type(out[row, c])(0.0)
 
 
 @wp.kernel
@@ -213,12 +218,14 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
 def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """out[n] = src[index[n]] (zero row where index < 0). src [M, C], index int64 [N] -> [N, C]."""
     channels = src.shape[1]
-    out = torch.zeros((index.shape[0], channels), dtype=src.dtype, device=src.device)
-    if index.shape[0] and channels:
-        src_vectors, width = wc.row_vectors(src)
-        lanes = wc.channel_lanes(src, channels // width)
-        wc.launch(gather_rows_kernel, (index.shape[0], lanes),
-                  [src_vectors, wc.arr(index), lanes, wc.row_vectors(out)[0]], src)
+    if not (index.shape[0] and channels):
+        return torch.zeros((index.shape[0], channels), dtype=src.dtype, device=src.device)
+    out = torch.empty((index.shape[0], channels), dtype=src.dtype, device=src.device)
+    vector_bytes = 16 if src.device.type == "cuda" else 32  # CPU: 32-byte (AVX) rows
+    src_vectors, width = wc.row_vectors(src, vector_bytes)
+    lanes = wc.channel_lanes(src, channels // width)
+    wc.launch_sharded(gather_rows_kernel, index.shape[0], lanes,
+                      [src_vectors, wc.arr(index), lanes, wc.row_vectors(out, vector_bytes)[0]], src, grain=4096)
     return out
 
 
