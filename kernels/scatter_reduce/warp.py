@@ -101,10 +101,12 @@ def gather_rows_kernel(first: int, src: wp.array2d(dtype=Any), index: wp.array(d
 
 
 @wp.kernel
-def scatter_to_argmax_kernel(grad_out: wp.array2d(dtype=Any), argmax: wp.array2d(dtype=wp.int64), lanes: int,
-                             grad_src: wp.array2d(dtype=Any)):
-    """Each source row is the argmax of at most its own segment, so plain stores never collide."""
+def scatter_to_argmax_kernel(first: int, grad_out: wp.array2d(dtype=Any), argmax: wp.array2d(dtype=wp.int64),
+                             lanes: int, grad_src: wp.array2d(dtype=Any)):
+    """Each source row is the argmax of at most its own segment, so plain stores never collide (nor do shards of
+    segments)."""
     seg, lane = wp.tid()
+    seg += first
     for c in range(lane, grad_out.shape[1], lanes):
         row = argmax[seg, c]
         if row >= wp.int64(0):
@@ -235,6 +237,6 @@ def scatter_to_argmax(grad_out: torch.Tensor, argmax: torch.Tensor, num_rows: in
     grad_src = torch.zeros((num_rows, channels), dtype=grad_out.dtype, device=grad_out.device)
     if segments and channels:
         lanes = wc.channel_lanes(grad_out, channels)
-        wc.launch(scatter_to_argmax_kernel, (segments, lanes),
-                  [wc.arr(grad_out), wc.arr(argmax), lanes, wc.arr(grad_src)], grad_out)
+        wc.launch_sharded(scatter_to_argmax_kernel, segments, lanes,
+                          [wc.arr(grad_out), wc.arr(argmax), lanes, wc.arr(grad_src)], grad_out, grain=256)
     return grad_src
