@@ -212,37 +212,49 @@ def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference
 @wp.kernel
 def count_tile_pairs(neighbors: wp.array2d(dtype=wp.int32), tile_rows: int, first_tile: int,
                      per_piece: wp.array2d(dtype=wp.int64), row_count: wp.array(dtype=wp.int64)):
-    """Thread = tile t: its pairs per offset (the centre left out) and each of its outputs' pairs."""
+    """Thread = tile t: its pairs per offset (the centre left out) and each of its outputs' pairs (row_count zeroed
+    before). Offsets outside, outputs inside: each offset's row of the table is read in order."""
     t = first_tile + wp.tid()
     num_offsets = neighbors.shape[0]
-    for n in range(t * tile_rows, wp.min((t + 1) * tile_rows, neighbors.shape[1])):
-        count = wp.int64(0)
-        for o in range(num_offsets):
-            if o != num_offsets / 2 and neighbors[o, n] >= 0:
-                per_piece[t, o] = per_piece[t, o] + wp.int64(1)
-                count += wp.int64(1)
-        row_count[n] = count
+    first = t * tile_rows
+    last = wp.min(first + tile_rows, neighbors.shape[1])
+    for o in range(num_offsets):
+        if o != num_offsets / 2:
+            count = wp.int64(0)
+            n = first
+            while n < last:  # while, not range(): cheaper loops on the CPU
+                if neighbors[o, n] >= 0:
+                    count += wp.int64(1)
+                    row_count[n] = row_count[n] + wp.int64(1)
+                n += 1
+            per_piece[t, o] = count
 
 
 @wp.kernel
 def fill_tile_pairs(neighbors: wp.array2d(dtype=wp.int32), tile_rows: int, first_tile: int,
                     piece_row: wp.array2d(dtype=wp.int64), tile_start: wp.array(dtype=wp.int64),
-                    row_start: wp.array(dtype=wp.int64), in_tiled: wp.array(dtype=wp.int64),
-                    col: wp.array(dtype=wp.int64)):
-    """Thread = tile t, outputs in order: each pair goes to the next row of its (tile, offset) piece (piece_row
-    starts at the piece's first row in the tile's block) and to its output's next CSR slot."""
+                    row_start: wp.array(dtype=wp.int64), filled: wp.array(dtype=wp.int64),
+                    in_tiled: wp.array(dtype=wp.int64), col: wp.array(dtype=wp.int64)):
+    """Thread = tile t, offsets in order, outputs in order within each: a pair goes to the next row of its (tile,
+    offset) piece (piece_row starts at the piece's first row in the tile's block) and to its output's next CSR slot
+    (row_start + filled, filled zeroed before), so the CSR lists each output's pairs by offset."""
     t = first_tile + wp.tid()
     num_offsets = neighbors.shape[0]
-    for n in range(t * tile_rows, wp.min((t + 1) * tile_rows, neighbors.shape[1])):
-        slot = row_start[n]
-        for o in range(num_offsets):
-            i = neighbors[o, n]
-            if o != num_offsets / 2 and i >= 0:
-                row = piece_row[t, o]
-                piece_row[t, o] = row + wp.int64(1)
-                in_tiled[tile_start[t] + row] = wp.int64(i)
-                col[slot] = row
-                slot += wp.int64(1)
+    first = t * tile_rows
+    last = wp.min(first + tile_rows, neighbors.shape[1])
+    for o in range(num_offsets):
+        if o != num_offsets / 2:
+            row = piece_row[t, o]
+            base = tile_start[t]
+            n = first
+            while n < last:
+                i = neighbors[o, n]
+                if i >= 0:
+                    in_tiled[base + row] = wp.int64(i)
+                    col[row_start[n] + filled[n]] = row
+                    filled[n] = filled[n] + wp.int64(1)
+                    row += wp.int64(1)
+                n += 1
 
 
 def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
@@ -253,7 +265,7 @@ def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
     num_offsets, n = table.shape
     num_tiles = -(-n // tile_rows)
     per_piece = torch.zeros((num_tiles, num_offsets), dtype=torch.int64)
-    row_count = torch.empty(n, dtype=torch.int64)
+    row_count = torch.zeros(n, dtype=torch.int64)
     common = [wc.arr(table), tile_rows]
     cpu_parallel(lambda first, count: wc.launch(count_tile_pairs, count, common + [
         first, wc.arr(per_piece), wc.arr(row_count)], table), num_tiles, min_rows=1)
@@ -264,9 +276,10 @@ def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
     piece_row = torch.cumsum(per_piece, 1) - per_piece
     in_tiled = torch.empty(rulebook.starts[-1], dtype=torch.int64)
     col = torch.empty_like(in_tiled)
+    filled = torch.zeros(n, dtype=torch.int64)
     cpu_parallel(lambda first, count: wc.launch(fill_tile_pairs, count, common + [
-        first, wc.arr(piece_row), wc.arr(tile_start), wc.arr(row_start), wc.arr(in_tiled), wc.arr(col)], table),
-        num_tiles, min_rows=1)
+        first, wc.arr(piece_row), wc.arr(tile_start), wc.arr(row_start), wc.arr(filled), wc.arr(in_tiled),
+        wc.arr(col)], table), num_tiles, min_rows=1)
     return in_tiled, col, per_piece, row_start
 
 
