@@ -3,10 +3,11 @@
 Row kernels launch as (rows, lanes): lane t handles channels t, t + lanes, ... (see
 ``warp_common.channel_lanes``). Sums on CUDA gather each segment's rows in row order
 (``warp_common.SORTED_GROUPING``: deterministic); on the CPU (one thread) atomic adds run in that order anyway.
-Max on CUDA: atomic max, then atomic min of the rows attaining it. Max on the CPU: the rows grouped by segment (a
-counting sort in row order), then one thread per segment walks its rows in ascending order over rows of 64-byte
-vectors (the compiler vectorises the compare-and-keep), the segments split over concurrent launches: about 10x
-the atomic kernels' speed there, whose scalar loops do not vectorise.
+Max on CUDA: atomic max, then atomic min of the rows attaining it. Sums and max on the CPU: the rows grouped by
+segment (a counting sort in row order), then one thread per segment walks its rows in ascending order over rows of
+64-byte vectors (the compiler vectorises the adds and the compare-and-keep), the segments split over concurrent
+launches: max about 10x the atomic kernels' speed there (whose scalar loops do not vectorise), sums 1.5x, and the
+sums are the one-thread atomic adds' bit for bit (same order).
 Conventions as in the reference: negative index rows are skipped, empty segments give 0, max's argmax is the
 lowest row attaining the maximum.
 """
@@ -152,28 +153,75 @@ def _cpu_max_kernel(width: int, scalar_name: str) -> Any:
     return max_segments
 
 
+@functools.cache
+def _cpu_sum_kernel(width: int, scalar_name: str) -> Any:
+    """Per-segment sums over rows of ``width``-vectors of ``scalar_name`` (CPU), each in ascending row order: the
+    order (and so the sums, bit for bit) of the one-thread atomic adds."""
+    row_t = wp.types.vector(length=width, dtype=getattr(wp, scalar_name))
+    options = {"enable_backward": False, "cpu_compiler_flags": "-march=native -mprefer-vector-width=512"}
+
+    @wp.kernel(module="unique", module_options=options)
+    def sum_segments(first: int, src: wp.array2d(dtype=row_t), starts: wp.array(dtype=wp.int32),
+                     order: wp.array(dtype=wp.int32), out: wp.array2d(dtype=row_t)):
+        s = wp.tid() + first
+        a = starts[s]
+        b = starts[s + 1]
+        for c in range(out.shape[1]):
+            total = row_t()
+            i = a
+            while i < b:
+                total = total + src[order[i], c]
+                i += 1
+            out[s, c] = total
+
+    return sum_segments
+
+
+def _cpu_grouping(index: torch.Tensor, num_segments: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rows grouped by segment in row order (a counting sort): (starts int32 [M + 1], order int32 [P])."""
+    counts = torch.zeros(num_segments + 1, dtype=torch.int32)  # one more: starts[M] = the rows counted
+    wc.launch(count_rows, index.shape[0], [wc.arr(index), wc.arr(counts)], like)
+    starts, _ = wc.exclusive_scan(counts, total=False)
+    order = torch.empty(index.shape[0], dtype=torch.int32)
+    filled = torch.zeros(num_segments, dtype=torch.int32)
+    wc.launch(wc.group_rows, index.shape[0], [wc.karg(index), wc.karg(starts), wc.karg(filled), wc.karg(order)], like)
+    return starts, order
+
+
+def _cpu_rows(t: torch.Tensor) -> tuple[Any, int]:
+    """A contiguous float [R, C] tensor as [R, C / w] rows of w-vectors of 64 bytes (or narrower where C needs it)."""
+    rows, channels = t.shape
+    width = 64 // t.element_size()
+    while channels % width:
+        width //= 2
+    scalar = wp.float64 if t.dtype == torch.float64 else wp.float32
+    return wc.karg(t.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
+
+
+def _scalar_name(t: torch.Tensor) -> str:
+    return "float64" if t.dtype == torch.float64 else "float32"
+
+
+def _cpu_segment_sum(src: torch.Tensor, index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``segment_reduce(..., "sum")`` on the CPU: (out [M, C], starts int32 [M + 1] of the grouping)."""
+    starts, order = _cpu_grouping(index, num_segments, src)
+    out = torch.empty((num_segments, src.shape[1]), dtype=src.dtype)
+    src_rows, width = _cpu_rows(src)
+    wc.launch_sharded(_cpu_sum_kernel(width, _scalar_name(src)), num_segments, 1,
+                      [src_rows, wc.karg(starts), wc.karg(order), _cpu_rows(out)[0]], src, grain=256)
+    return out, starts
+
+
 def _cpu_segment_max(src: torch.Tensor, index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``segment_reduce(..., "max")`` on the CPU: (out [M, C], argmax int64 [M, C])."""
     rows, channels = src.shape
-    counts = torch.zeros(num_segments + 1, dtype=torch.int32)  # one more: starts[M] = the rows counted
-    wc.launch(count_rows, rows, [wc.arr(index), wc.arr(counts)], src)
-    starts, _ = wc.exclusive_scan(counts, total=False)
-    order = torch.empty(rows, dtype=torch.int32)
-    filled = torch.zeros(num_segments, dtype=torch.int32)
-    wc.launch(wc.group_rows, rows, [wc.karg(index), wc.karg(starts), wc.karg(filled), wc.karg(order)], src)
-    width = 64 // src.element_size()
-    while channels % width:
-        width //= 2
-    kernel = _cpu_max_kernel(width, "float64" if src.dtype == torch.float64 else "float32")
-    row_t = wp.types.vector(length=width, dtype=wp.float64 if src.dtype == torch.float64 else wp.float32)
+    starts, order = _cpu_grouping(index, num_segments, src)
+    src_rows, width = _cpu_rows(src)
     out = torch.empty((num_segments, channels), dtype=src.dtype)
     argmax = torch.empty((num_segments, channels), dtype=torch.int64)
-    vectors = channels // width
-    wc.launch_sharded(kernel, num_segments, 1,
-                      [wc.karg(src.view(rows, vectors, width), row_t), wc.karg(starts), wc.karg(order),
-                       wc.karg(out.view(num_segments, vectors, width), row_t),
-                       wc.karg(argmax.view(num_segments, vectors, width), wp.types.vector(length=width, dtype=wp.int64))],
-                      src, grain=256)
+    arg_rows = wc.karg(argmax.view(num_segments, channels // width, width), wp.types.vector(length=width, dtype=wp.int64))
+    wc.launch_sharded(_cpu_max_kernel(width, _scalar_name(src)), num_segments, 1,
+                      [src_rows, wc.karg(starts), wc.karg(order), _cpu_rows(out)[0], arg_rows], src, grain=256)
     return out, argmax
 
 
@@ -184,6 +232,13 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
     lanes = wc.channel_lanes(src, channels)
     go = rows > 0 and channels > 0
     a_src, a_index = wc.arr(src), wc.arr(index)
+    if reduce in ("sum", "mean") and src.device.type == "cpu" and go and num_segments:
+        out, starts = _cpu_segment_sum(src, index, num_segments)
+        if reduce == "sum":
+            return out, None
+        counts = (starts[1:] - starts[:-1]).to(src.dtype)
+        wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
+        return out, counts
     if reduce in ("sum", "mean"):
         out = torch.zeros((num_segments, channels), dtype=src.dtype, device=src.device)
         if go:
