@@ -191,9 +191,17 @@ def launch(kernel: Any, dim: int, inputs: list[Any], like: torch.Tensor) -> None
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 
 
-def _concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like: torch.Tensor) -> None:
-    """Launch ``kernel`` once per (dim, inputs), concurrently on a small thread pool when there are several."""
+def cpu_pool() -> concurrent.futures.ThreadPoolExecutor:
+    """The thread pool (one worker per torch thread) that the Warp backends' concurrent CPU launches share."""
     global _pool
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
+                                                      thread_name_prefix="unilion-warp")
+    return _pool
+
+
+def launch_concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like: torch.Tensor) -> None:
+    """Launch ``kernel`` once per (dim, inputs), concurrently on ``cpu_pool`` when there are several."""
     if not launches:
         return
     if len(launches) == 1:
@@ -203,10 +211,7 @@ def _concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like: torc
     if kernel.is_generic:  # resolve the overload here: the threads would each add it to the module, racing
         kernel = kernel.add_overload(kernel.infer_argument_types(launches[0][1]))
     wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
-    if _pool is None:
-        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
-                                                      thread_name_prefix="unilion-warp-shards")
-    futures = [_pool.submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
+    futures = [cpu_pool().submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
     for future in futures:
         future.result()
 
@@ -220,8 +225,8 @@ def launch_sharded(kernel: Any, items: int, lanes: int, inputs: list[Any], like:
     only their own items' outputs. CUDA takes one launch."""
     shards = 1 if like.device.type == "cuda" else max(1, min(torch.get_num_threads(), items // grain))
     bounds = [items * i // shards for i in range(shards + 1)]
-    _concurrently(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo],
-                  like)
+    launch_concurrently(kernel, [((hi - lo, lanes), [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:])
+                                 if hi > lo], like)
 
 
 @wp.kernel
@@ -309,3 +314,19 @@ def row_vectors(tensor: torch.Tensor, vector_bytes: int = 16) -> tuple[Any, int]
         scalar = wp.float64 if tensor.dtype == torch.float64 else wp.float32
         return arr(tensor.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
     return arr(tensor), 1
+
+
+def scalar_name(dtype: torch.dtype) -> str:
+    """Warp's name of the float scalar a float32 / float64 tensor holds (kernel factories are cached by it)."""
+    return "float64" if dtype == torch.float64 else "float32"
+
+
+def vector_rows(tensor: torch.Tensor, vector_bytes: int) -> tuple[Any, int]:
+    """A contiguous float32 / float64 [R, C] tensor as a launch descriptor of [R, C / w] w-vectors, and w: the widest
+    power of two of at most ``vector_bytes`` bytes that divides C (1 at worst), for kernels compiled per width."""
+    rows, channels = tensor.shape
+    width = vector_bytes // tensor.element_size()
+    while channels % width:
+        width //= 2
+    vector = wp.types.vector(length=width, dtype=getattr(wp, scalar_name(tensor.dtype)))
+    return karg(tensor.view(rows, channels // width, width), vector), width

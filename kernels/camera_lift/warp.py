@@ -280,20 +280,10 @@ def _row_kernels(scalar_name: str, width: int, k: int) -> Any:
 
 
 def _rows(tensor: torch.Tensor) -> tuple[Any, int]:
-    """A contiguous [R, C] float tensor as a Warp [R, C / w] array of w-vectors, and w.
-
-    Vectors of 16 bytes on CUDA (one 128-bit load a lane), 32 on the CPU (AVX registers: the row loops run
-    about twice as fast as with 16), or narrower where C is not a multiple."""
-    rows, channels = tensor.shape
-    width = (16 if tensor.device.type == "cuda" else 32) // tensor.element_size()
-    while channels % width:
-        width //= 2
-    vector = wp.types.vector(length=width, dtype=wp.float64 if tensor.dtype == torch.float64 else wp.float32)
-    return wc.karg(tensor.view(rows, channels // width, width), vector), width
-
-
-def _scalar_name(dtype: torch.dtype) -> str:
-    return "float64" if dtype == torch.float64 else "float32"
+    """A contiguous [R, C] float tensor as [R, C / w] w-vectors (``warp_common.vector_rows``), and w: 16 bytes on
+    CUDA (one 128-bit load a lane), 32 on the CPU (AVX registers: the row loops run about twice as fast as with 16),
+    or narrower where C is not a multiple."""
+    return wc.vector_rows(tensor, 16 if tensor.device.type == "cuda" else 32)
 
 
 def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid
@@ -310,7 +300,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
     packed = packed_top_k(depth_probs.dtype, depth_bins)
     tiles = depth_probs.view(batch * cams, depth_bins, hw // lanes, lanes).permute(0, 2, 1, 3)  # a view
     bits = tiles.view(torch.int32) if packed else torch.empty((0, 0, 0, lanes), dtype=torch.int32, device=device)
-    kernel = _candidates_kernel(grid.k, _scalar_name(rows.dtype), lanes, packed)
+    kernel = _candidates_kernel(grid.k, wc.scalar_name(rows.dtype), lanes, packed)
     wc.launch_sharded(kernel, batch * cams * hw // lanes, 1,
                    [wc.karg(bits, wp.types.vector(length=lanes, dtype=wp.int32)), wc.karg(tiles),
                     bin_bits(depth_bins), wc.karg(params), cams, width, wp.vec2d(*grid.pixel_step),
@@ -336,7 +326,7 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
                       [wc.karg(inverse), wc.karg(starts), wc.karg(filled), wc.karg(order)], rows)
         row_vectors, width_v = _rows(rows)
         lanes = wc.channel_lanes(rows, channels // width_v)
-        summed, _ = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+        summed, _ = _row_kernels(wc.scalar_name(rows.dtype), width_v, grid.k)
         wc.launch_sharded(summed, m, lanes, [wc.karg(order), wc.karg(starts), wc.karg(counts), row_vectors,
                                           wc.karg(weights), lanes, _rows(out)[0]], rows)
     return coords, out, inverse, bins, weights
@@ -354,7 +344,7 @@ def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Ten
         return grad_rows, grad_probs
     row_vectors, width_v = _rows(rows)
     lanes = wc.channel_lanes(rows, channels // width_v)
-    _, backward = _row_kernels(_scalar_name(rows.dtype), width_v, grid.k)
+    _, backward = _row_kernels(wc.scalar_name(rows.dtype), width_v, grid.k)
     wc.launch_sharded(backward, pixels, lanes,
                    [_rows(grad_out)[0], row_vectors, wc.karg(inverse), wc.karg(bins), wc.karg(weights), lanes,
                     probs_shape[2], probs_shape[3] * probs_shape[4], int(need_rows), int(need_probs),

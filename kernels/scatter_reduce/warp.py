@@ -188,27 +188,13 @@ def _cpu_grouping(index: torch.Tensor, num_segments: int, like: torch.Tensor) ->
     return starts, order
 
 
-def _cpu_rows(t: torch.Tensor) -> tuple[Any, int]:
-    """A contiguous float [R, C] tensor as [R, C / w] rows of w-vectors of 64 bytes (or narrower where C needs it)."""
-    rows, channels = t.shape
-    width = 64 // t.element_size()
-    while channels % width:
-        width //= 2
-    scalar = wp.float64 if t.dtype == torch.float64 else wp.float32
-    return wc.karg(t.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
-
-
-def _scalar_name(t: torch.Tensor) -> str:
-    return "float64" if t.dtype == torch.float64 else "float32"
-
-
 def _cpu_segment_sum(src: torch.Tensor, index: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``segment_reduce(..., "sum")`` on the CPU: (out [M, C], starts int32 [M + 1] of the grouping)."""
     starts, order = _cpu_grouping(index, num_segments, src)
     out = torch.empty((num_segments, src.shape[1]), dtype=src.dtype)
-    src_rows, width = _cpu_rows(src)
-    wc.launch_sharded(_cpu_sum_kernel(width, _scalar_name(src)), num_segments, 1,
-                      [src_rows, wc.karg(starts), wc.karg(order), _cpu_rows(out)[0]], src, grain=256)
+    src_rows, width = wc.vector_rows(src, 64)
+    wc.launch_sharded(_cpu_sum_kernel(width, wc.scalar_name(src.dtype)), num_segments, 1,
+                      [src_rows, wc.karg(starts), wc.karg(order), wc.vector_rows(out, 64)[0]], src, grain=256)
     return out, starts
 
 
@@ -216,12 +202,12 @@ def _cpu_segment_max(src: torch.Tensor, index: torch.Tensor, num_segments: int) 
     """``segment_reduce(..., "max")`` on the CPU: (out [M, C], argmax int64 [M, C])."""
     rows, channels = src.shape
     starts, order = _cpu_grouping(index, num_segments, src)
-    src_rows, width = _cpu_rows(src)
+    src_rows, width = wc.vector_rows(src, 64)
     out = torch.empty((num_segments, channels), dtype=src.dtype)
     argmax = torch.empty((num_segments, channels), dtype=torch.int64)
     arg_rows = wc.karg(argmax.view(num_segments, channels // width, width), wp.types.vector(length=width, dtype=wp.int64))
-    wc.launch_sharded(_cpu_max_kernel(width, _scalar_name(src)), num_segments, 1,
-                      [src_rows, wc.karg(starts), wc.karg(order), _cpu_rows(out)[0], arg_rows], src, grain=256)
+    wc.launch_sharded(_cpu_max_kernel(width, wc.scalar_name(src.dtype)), num_segments, 1,
+                      [src_rows, wc.karg(starts), wc.karg(order), wc.vector_rows(out, 64)[0], arg_rows], src, grain=256)
     return out, argmax
 
 
@@ -231,14 +217,17 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
     rows, channels = src.shape
     lanes = wc.channel_lanes(src, channels)
     go = rows > 0 and channels > 0
+    if src.device.type == "cpu" and go and num_segments:
+        if reduce == "max":
+            return _cpu_segment_max(src, index, num_segments)
+        if reduce in ("sum", "mean"):
+            out, starts = _cpu_segment_sum(src, index, num_segments)
+            if reduce == "sum":
+                return out, None
+            counts = (starts[1:] - starts[:-1]).to(src.dtype)
+            wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
+            return out, counts
     a_src, a_index = wc.arr(src), wc.arr(index)
-    if reduce in ("sum", "mean") and src.device.type == "cpu" and go and num_segments:
-        out, starts = _cpu_segment_sum(src, index, num_segments)
-        if reduce == "sum":
-            return out, None
-        counts = (starts[1:] - starts[:-1]).to(src.dtype)
-        wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
-        return out, counts
     if reduce in ("sum", "mean"):
         out = torch.zeros((num_segments, channels), dtype=src.dtype, device=src.device)
         if go:
@@ -259,8 +248,6 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
             wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
         return out, counts
     if reduce == "max":
-        if src.device.type == "cpu" and go and num_segments:
-            return _cpu_segment_max(src, index, num_segments)
         out = torch.full((num_segments, channels), float("-inf"), dtype=src.dtype, device=src.device)
         argmax = torch.full((num_segments, channels), rows, dtype=torch.int64, device=src.device)
         if go:

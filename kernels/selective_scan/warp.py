@@ -39,7 +39,6 @@ rows of N-vectors; D, delta_bias (dim,).
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
-import concurrent.futures
 import dataclasses
 import functools
 import types
@@ -47,6 +46,7 @@ from typing import Any
 
 import torch
 
+from unilion.kernels import warp_common as wc
 from unilion.kernels import warp_runtime
 
 CHUNK = 64           # CPU: steps between saved states (backward memory: L / CHUNK states per channel)
@@ -917,17 +917,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                                  partials=partials, block_dim=BLOCK if tiled else 0)
 
 
-_pool: concurrent.futures.ThreadPoolExecutor | None = None
-
-
-def _cpu_pool() -> concurrent.futures.ThreadPoolExecutor:
-    global _pool
-    if _pool is None:
-        _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, torch.get_num_threads()),
-                                                      thread_name_prefix="unilion-warp")
-    return _pool
-
-
 def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.Tensor, block_dim: int = 0) -> None:
     """Launch ``kernel`` over channels [0, count); its first input is the channel offset.
 
@@ -944,13 +933,9 @@ def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.T
     if shards <= 1:
         wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
         return
-    wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
     units = count // unit
     bounds = [unit * (units * i // shards) for i in range(shards + 1)]
-    futures = [_cpu_pool().submit(wp.launch, kernel, dim=hi - lo, inputs=[lo, *inputs], device=device)
-               for lo, hi in zip(bounds[:-1], bounds[1:])]
-    for f in futures:
-        f.result()
+    wc.launch_concurrently(kernel, [(hi - lo, [lo, *inputs]) for lo, hi in zip(bounds[:-1], bounds[1:])], like)
 
 
 def _rows(t: torch.Tensor, vec: Any) -> Any:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch
@@ -28,9 +27,6 @@ from unilion.kernels.subm_conv import reference
 from unilion.kernels.subm_conv.reference import Int3
 
 wp = wc.wp
-
-_pool: dict[str, Any] = {"executor": None, "workers": 0}
-
 
 def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) -> None:
     """``run(first, count)`` over contiguous row ranges covering [0, n), one per torch CPU thread, concurrently.
@@ -44,11 +40,8 @@ def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) 
         run(0, n)
         return
     wp.load_module(sys.modules[__name__], device="cpu")
-    if _pool["workers"] < parts - 1:
-        _pool["executor"] = ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="unilion-warp")
-        _pool["workers"] = parts - 1
     bounds = [n * p // parts for p in range(parts + 1)]
-    futures = [_pool["executor"].submit(run, bounds[p], bounds[p + 1] - bounds[p]) for p in range(1, parts)]
+    futures = [wc.cpu_pool().submit(run, bounds[p], bounds[p + 1] - bounds[p]) for p in range(1, parts)]
     run(bounds[0], bounds[1])
     for future in futures:
         future.result()
