@@ -54,6 +54,7 @@ SUB_CPU = 64         # CPU: steps recomputed into thread-local storage at a time
 CHUNK_CUDA = 64      # CUDA: 64x2 (kept starts, shuffles, split) beat 32x2 by 3 % fwd+bwd on an H100 (bench/RESULTS.md)
 SUB_CUDA = 2         # CUDA: a sub-chunk's states stay in registers (4 spills to local memory: bench/cuda_resources.py)
 PREFETCH_CUDA = 8    # CUDA forward: steps whose inputs the output pass loads ahead (Plan.prefetch; bench/RESULTS.md)
+BACKWARD_REGISTERS_CUDA = 128  # CUDA backward: chunk_backward's register cap (Plan.backward_registers; bench/RESULTS.md)
 BLOCK = 32           # CUDA backward: channels per thread block whose dB/dC are summed before the atomics
 # Rows of the strides table a launch gets: (batch, dim, L) element strides of each per-step array.
 U, DELTA, Z, OUT, DOUT, DU, DDELTA, DZ = range(8)
@@ -80,7 +81,8 @@ class Plan:
     #                         sums to a slice of its own (plain stores), summed over the slices after the launch:
     #                         no atomics, and the same dB/dC every run
     backward_registers: int = 0  # CUDA chunk_backward: a register cap (``__maxnreg__``; 0: the compiler's choice,
-    #                              153 at the default plan, so 12 warps an SM): fewer registers, more warps, spills
+    #                              153 for the default plan's other settings, so 12 warps an SM): fewer registers,
+    #                              more warps, spills (the CUDA default: BACKWARD_REGISTERS_CUDA)
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
     #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
     #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
@@ -100,10 +102,12 @@ class Plan:
     def for_device(device: torch.device) -> "Plan":
         """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU."""
         # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk
-        # starts, warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100
+        # starts, warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100; its
+        # register cap of 128 (from 153): 4.18 -> 3.86 ms (H100, 2026-12-14; caps of 112 and 96 gave 4.14, 4.28 ms)
         if device.type != "cuda":
             return Plan(False, CHUNK, SUB_CPU)
-        return Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2, prefetch=PREFETCH_CUDA)
+        return Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2, prefetch=PREFETCH_CUDA,
+                    backward_registers=BACKWARD_REGISTERS_CUDA)
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)

@@ -342,14 +342,14 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
         if pairs is not None:
             c_in, c_out = weight.shape[1:]
             x_rows = features.new_empty((pairs.rulebook.starts[-1], c_in))
-            # padding rows gather row 0 (any row); zeroed, they add nothing to x^T g
-            gather(features, pairs.out_rows, x_rows)
-            x_rows.masked_fill_(~pairs.real[:, None], 0)
+            gather(features, pairs.out_rows, x_rows)  # padding rows gather row 0; the products below skip them
             blocks = features.new_empty((pairs.offsets.shape[0], c_in, c_out))  # each block's x^T g
-            for first, block, count, rows in pairs.buckets:
-                span = slice(first, first + count * rows)
-                torch.bmm(x_rows[span].view(count, rows, c_in).transpose(1, 2), g_rows[span].view(count, rows, c_out),
-                          out=blocks[block:block + count])
+            # One GEMM a block over its real rows, not one batched GEMM a bucket: for this long reduction (K = the
+            # block's pairs, a 128 x 128 output) cuBLAS splits K over the card in a plain GEMM but not in a batched
+            # one (H100, 2026-12-14, float32: 2.9 ms in the bucketed GEMMs, 4.2x the forward's, same FLOPs).
+            ends = pairs.rulebook.cache["valid_ends"]
+            for i, (first, end) in enumerate(zip(pairs.rulebook.starts[:-1], ends)):
+                torch.mm(x_rows[first:end].T, g_rows[first:end], out=blocks[i])
             grad_w.index_copy_(0, num_offsets - 1 - pairs.offsets, blocks.to(acc))
         grad_w = grad_w.to(weight.dtype)
     return grad_x, grad_w
