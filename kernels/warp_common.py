@@ -208,8 +208,7 @@ def launch_concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like
         launch(kernel, *launches[0], like)
         return
     device = warp_runtime.device_of(like)
-    if kernel.is_generic:  # resolve the overload here: the threads would each add it to the module, racing
-        kernel = kernel.add_overload(kernel.infer_argument_types(launches[0][1]))
+    kernel = warp_runtime.concrete(kernel, launches[0][1])  # here: the threads would each add it, racing
     wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
     futures = [cpu_pool().submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
     for future in futures:

@@ -94,10 +94,26 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return descriptor
 
 
+_overloads: dict[tuple, Any] = {}
+
+
+def concrete(kernel: Any, inputs: list[Any]) -> Any:
+    """``kernel``, or for a generic (``Any``-typed) kernel its overload for ``inputs`` (``wp.array``s and
+    scalars), cached by the inputs' types, dtypes and ranks: Warp's own lookup rebuilds the type signature on every
+    launch (about 25 us of host time). Not thread-safe on a first call: resolve before launching from threads."""
+    if not kernel.is_generic:
+        return kernel
+    key = (kernel, *((type(a), getattr(a, "dtype", None), getattr(a, "ndim", None)) for a in inputs))
+    found = _overloads.get(key)
+    if found is None:
+        found = _overloads[key] = kernel.add_overload(kernel.infer_argument_types(inputs))
+    return found
+
+
 def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int | None = None) -> None:
     """Launch ``kernel`` on ``like``'s device and, on CUDA, on PyTorch's current stream (``block_dim``: threads
     per block on CUDA, Warp's default when None)."""
-    warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream_of(like),
+    warp().launch(concrete(kernel, inputs), dim=dim, inputs=inputs, device=device_of(like), stream=stream_of(like),
                   block_dim=block_dim or 256)
 
 

@@ -237,9 +237,10 @@ class BucketedPairs(NamedTuple):
     block padded to its bucket's longest, so that one batched GEMM serves a bucket (6 instead of 26 GEMMs a pass
     on the issue's LiDAR workload, with 2.5 % padding rows). ``rulebook``: the padded pair list (``starts`` delimit
     the padded blocks; padding rows have in_index 0 and out_index -1; ``cache["valid_ends"]`` ends each block's
-    real rows); ``offsets`` int64 [blocks]: each block's offset; ``buckets``: (first row, first block, blocks,
-    rows per block) per bucket, host ints; ``real`` bool [R]: the rows that are pairs, not padding;
-    ``out_rows`` int64 [R]: out_index with padding at row 0, a gather index (padding rows are zeroed after it)."""
+    real rows, ``cache["real_cuts"]`` holds (first, end) of each block's real rows, flat); ``offsets`` int64
+    [blocks]: each block's offset; ``buckets``: (first row, first block, blocks, rows per block) per bucket, host
+    ints; ``real`` bool [R]: the rows that are pairs, not padding; ``out_rows`` int64 [R]: out_index with padding
+    at row 0, a gather index (what padding rows gather is never used)."""
 
     rulebook: Rulebook
     offsets: torch.Tensor
@@ -279,7 +280,8 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
     in_index = torch.where(real, rulebook.in_index[at], 0) if padded_rows else at
     out_index = torch.where(real, outputs, -1) if padded_rows else at
     out_rows = torch.where(real, outputs, 0) if padded_rows else at
-    cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1]}
+    cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1],
+             "real_cuts": tuple(i for b in blocks for i in (b[0], b[0] + b[2]))}
     padded = Rulebook(rulebook.neighbors, in_index, out_index, tuple(b[0] for b in blocks) + (padded_rows,), cache)
     found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real, out_rows)
     return found
@@ -347,9 +349,10 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
             # One GEMM a block over its real rows, not one batched GEMM a bucket: for this long reduction (K = the
             # block's pairs, a 128 x 128 output) cuBLAS splits K over the card in a plain GEMM but not in a batched
             # one (H100, 2026-12-14, float32: 2.9 ms in the bucketed GEMMs, 4.2x the forward's, same FLOPs).
-            ends = pairs.rulebook.cache["valid_ends"]
-            for i, (first, end) in enumerate(zip(pairs.rulebook.starts[:-1], ends)):
-                torch.mm(x_rows[first:end].T, g_rows[first:end], out=blocks[i])
+            cuts = pairs.rulebook.cache["real_cuts"]  # block i's real rows: piece 2i + 1
+            for x_block, g_block, out in zip(x_rows.tensor_split(cuts)[1::2], g_rows.tensor_split(cuts)[1::2],
+                                             blocks.unbind(0)):
+                torch.mm(x_block.T, g_block, out=out)
             grad_w.index_copy_(0, num_offsets - 1 - pairs.offsets, blocks.to(acc))
         grad_w = grad_w.to(weight.dtype)
     return grad_x, grad_w
