@@ -342,20 +342,36 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
         grad_w = torch.zeros(weight.shape, dtype=acc, device=weight.device)
         grad_w[num_offsets // 2] = (features.T @ grad_out).to(acc)
         if pairs is not None:
-            c_in, c_out = weight.shape[1:]
-            x_rows = features.new_empty((pairs.rulebook.starts[-1], c_in))
-            gather(features, pairs.out_rows, x_rows)  # padding rows gather row 0; the products below skip them
-            blocks = features.new_empty((pairs.offsets.shape[0], c_in, c_out))  # each block's x^T g
-            # One GEMM a block over its real rows, not one batched GEMM a bucket: for this long reduction (K = the
-            # block's pairs, a 128 x 128 output) cuBLAS splits K over the card in a plain GEMM but not in a batched
-            # one (H100, 2026-12-14, float32: 2.9 ms in the bucketed GEMMs, 4.2x the forward's, same FLOPs).
-            cuts = pairs.rulebook.cache["real_cuts"]  # block i's real rows: piece 2i + 1
-            for x_block, g_block, out in zip(x_rows.tensor_split(cuts)[1::2], g_rows.tensor_split(cuts)[1::2],
-                                             blocks.unbind(0)):
-                torch.mm(x_block.T, g_block, out=out)
-            grad_w.index_copy_(0, num_offsets - 1 - pairs.offsets, blocks.to(acc))
+            x_rows = features.new_empty((pairs.rulebook.starts[-1], features.shape[1]))
+            gather(features, pairs.out_rows, x_rows)  # padding rows gather row 0 (any row)
+            grad_w.index_copy_(0, num_offsets - 1 - pairs.offsets, _block_weight_grads(x_rows, g_rows, pairs).to(acc))
         grad_w = grad_w.to(weight.dtype)
     return grad_x, grad_w
+
+
+def _block_weight_grads(x_rows: torch.Tensor, g_rows: torch.Tensor, pairs: BucketedPairs) -> torch.Tensor:
+    """Each block's x^T g [blocks, C_in, C_out] (x_rows' dtype) over its real rows; x_rows [R, C_in], g_rows
+    [R, C_out] in ``pairs``' padded layout (x_rows' padding rows are overwritten).
+
+    float32 / float64: one GEMM a block over its real rows, for cuBLAS splits this long reduction (K = the block's
+    pairs, a C_in x C_out output) over the card in a plain GEMM but not in a batched one (H100, 2026-12-14, the
+    issue's workload: weight-gradient GEMMs 3.0 -> 0.5 ms, fwd+bwd 7.2 / 7.6 -> 5.7 / 5.4 ms). float16 / bfloat16:
+    one batched tensor-core GEMM a bucket, padding rows zeroed: its fewer launches win there, the pass being
+    bound by the host (fwd+bwd 5.6 / 5.7 ms against 6.0 / 6.0 ms a block)."""
+    c_in, c_out = x_rows.shape[1], g_rows.shape[1]
+    blocks = x_rows.new_empty((pairs.offsets.shape[0], c_in, c_out))
+    if x_rows.dtype in _HALF:
+        x_rows.masked_fill_(~pairs.real[:, None], 0)
+        for first, block, count, rows in pairs.buckets:
+            span = slice(first, first + count * rows)
+            torch.bmm(x_rows[span].view(count, rows, c_in).transpose(1, 2), g_rows[span].view(count, rows, c_out),
+                      out=blocks[block:block + count])
+        return blocks
+    cuts = pairs.rulebook.cache["real_cuts"]  # block i's real rows: piece 2i + 1
+    for x_block, g_block, out in zip(x_rows.tensor_split(cuts)[1::2], g_rows.tensor_split(cuts)[1::2],
+                                     blocks.unbind(0)):
+        torch.mm(x_block.T, g_block, out=out)
+    return blocks
 
 
 def _add_product(target: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
