@@ -130,6 +130,9 @@ def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torc
     """Kernel-level calls of the Warp scan (float32/float64 only) under explicit schedules."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
+    if plans and dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"--warp-plans: the kernel-level calls take float32 or float64 (the API casts half types "
+                         f"before its kernels), got {dtype}")
     batch, dim, length, n = shape
     u, delta, A, B, C, D, z, bias = make_inputs(batch, dim, length, n, device, dtype, False, layout)
     args = (u, delta, A, B.unsqueeze(1).contiguous(), C.unsqueeze(1).contiguous(), D, z, bias, True)
