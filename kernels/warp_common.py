@@ -299,7 +299,7 @@ def channel_lanes(tensor: torch.Tensor, channels: int) -> int:
 
 
 def row_vectors(tensor: torch.Tensor, vector_bytes: int = 16) -> tuple[Any, int]:
-    """View a contiguous float [R, C] tensor as a Warp [R, C / k] array of k-vectors, and k.
+    """View a contiguous float [R, C] tensor as a launch descriptor (``karg``) of [R, C / k] k-vectors, and k.
 
     Row copies and sums then move ``vector_bytes`` per element (16: vec4 float32 / vec2 float64; more is halved
     down to 16 where C needs it) where C allows, else scalars, which is what makes them memory-bound rather than
@@ -311,8 +311,8 @@ def row_vectors(tensor: torch.Tensor, vector_bytes: int = 16) -> tuple[Any, int]
         width //= 2
     if width > 1 and channels % width == 0:
         scalar = wp.float64 if tensor.dtype == torch.float64 else wp.float32
-        return arr(tensor.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
-    return arr(tensor), 1
+        return karg(tensor.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
+    return karg(tensor), 1
 
 
 def scalar_name(dtype: torch.dtype) -> str:

@@ -91,22 +91,47 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
         raise ValueError(f"tensor: Warp arrays have at most 4 dimensions, got shape {shape}")
     descriptor = _descriptor_type()(tensor.data_ptr(), 0, len(shape), shape, [s * size for s in strides])
     descriptor._tensor = tensor
+    descriptor._wp_type = _array_type(tensor.dtype, dtype, len(shape))  # what ``concrete`` resolves a generic by
     return descriptor
+
+
+@functools.cache
+def _array_type(torch_dtype: torch.dtype, dtype: Any, ndim: int) -> Any:
+    """The Warp array type (dtype, ndim) a descriptor stands for, as a generic kernel's overload is keyed."""
+    wp = warp()
+    return wp.array(dtype=wp.dtype_from_torch(torch_dtype) if dtype is None else dtype, ndim=ndim)
 
 
 _overloads: dict[tuple, Any] = {}
 
 
+def _signature(arg: Any) -> Any:
+    """What selects a generic kernel's overload: a descriptor's array type, a ``wp.array``'s dtype and rank, else
+    the argument's Python type."""
+    found = getattr(arg, "_wp_type", None)
+    if found is not None:
+        return found
+    return type(arg), getattr(arg, "dtype", None), getattr(arg, "ndim", None)
+
+
 def concrete(kernel: Any, inputs: list[Any]) -> Any:
-    """``kernel``, or for a generic (``Any``-typed) kernel its overload for ``inputs`` (``wp.array``s and
-    scalars), cached by the inputs' types, dtypes and ranks: Warp's own lookup rebuilds the type signature on every
-    launch (about 25 us of host time). Not thread-safe on a first call: resolve before launching from threads."""
+    """``kernel``, or for a generic (``Any``-typed) kernel its overload for ``inputs`` (``kernel_array``
+    descriptors, ``wp.array``s, scalars), cached by their signatures: Warp's own lookup rebuilds the type signature
+    on every launch (about 25 us of host time), and takes no descriptors. Not thread-safe on a first call: resolve
+    before launching from threads."""
     if not kernel.is_generic:
         return kernel
-    key = (kernel, *((type(a), getattr(a, "dtype", None), getattr(a, "ndim", None)) for a in inputs))
+    key = (kernel, *map(_signature, inputs))
     found = _overloads.get(key)
     if found is None:
-        found = _overloads[key] = kernel.add_overload(kernel.infer_argument_types(inputs))
+        if any(hasattr(a, "_wp_type") for a in inputs):  # Warp infers no types from descriptors
+            wp = warp()
+            types = [a._wp_type if hasattr(a, "_wp_type") else
+                     wp.array(dtype=a.dtype, ndim=a.ndim) if isinstance(a, wp.array) else declared
+                     for a, declared in zip(inputs, kernel.adj.arg_types.values())]
+        else:
+            types = kernel.infer_argument_types(inputs)
+        found = _overloads[key] = kernel.add_overload(types)
     return found
 
 

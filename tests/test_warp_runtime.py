@@ -69,3 +69,22 @@ def test_kernel_array_rejects_bad_views():
         warp_runtime.kernel_array(torch.zeros(3, dtype=torch.float64), wp.float32)
     with pytest.raises(ValueError, match="at most 4"):
         warp_runtime.kernel_array(torch.zeros(1, 1, 1, 1, 2))
+
+
+def test_generic_kernel_overload_from_descriptors(device):
+    """``concrete`` picks a generic kernel's overload from descriptors as Warp does from ``wp.array``s (the same
+    overload object), caches it, and tells dtypes apart; the launch through descriptors copies the right rows."""
+    from unilion.kernels.subm_conv.warp import gather_rows
+
+    src = torch.randn(6, 4, device=device)
+    index = torch.tensor([5, 0, 3], device=device)
+    out = torch.empty(3, 4, device=device)
+    descriptors = [wc.karg(src), wc.karg(index), 1, wc.karg(out)]
+    overload = warp_runtime.concrete(gather_rows, descriptors)
+    assert not overload.is_generic
+    assert warp_runtime.concrete(gather_rows, descriptors) is overload
+    assert warp_runtime.concrete(gather_rows, [wc.arr(src), wc.arr(index), 1, wc.arr(out)]) is overload
+    wide = [wc.karg(src.double()), wc.karg(index), 1, wc.karg(out.double())]
+    assert warp_runtime.concrete(gather_rows, wide) is not overload
+    wc.launch(gather_rows, (3, 1), descriptors, src)
+    assert torch.equal(out, src[index])

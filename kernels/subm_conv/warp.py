@@ -163,16 +163,16 @@ def _words(tensor: torch.Tensor) -> tuple[Any, int]:
     rows, channels = tensor.shape
     row_bytes = channels * tensor.element_size()
     if row_bytes % 16 or row_bytes == 0:
-        return wc.arr(tensor), channels
+        return wc.karg(tensor), channels
     words = row_bytes // 16
-    return wc.arr(tensor.view(torch.int32).view(rows, words, 4), wp.types.vector(4, wp.int32)), words
+    return wc.karg(tensor.view(torch.int32).view(rows, words, 4), wp.types.vector(4, wp.int32)), words
 
 
 def warp_gather(src: torch.Tensor, index: torch.Tensor, out: torch.Tensor) -> None:
     """out[i] = src[index[i]]: src [M, C], index int64 [m], out [m, C] (contiguous); rows copied as 16-byte words."""
     src_words, words = _words(src)
     lanes = wc.channel_lanes(src, words)
-    wc.launch(gather_rows, (index.shape[0], lanes), [src_words, wc.arr(index), lanes, _words(out)[0]], src)
+    wc.launch(gather_rows, (index.shape[0], lanes), [src_words, wc.karg(index), lanes, _words(out)[0]], src)
 
 
 def _pair_sum_rows(out: torch.Tensor, product: torch.Tensor) -> tuple[Any, Any, int]:
@@ -184,9 +184,9 @@ def _pair_sum_rows(out: torch.Tensor, product: torch.Tensor) -> tuple[Any, Any, 
         return out_rows, product_rows, width
     rows, channels = out.shape
     if out.dtype == torch.float32 and product.dtype == torch.float16 and channels % 8 == 0 and channels:
-        return (wc.arr(out.view(rows, channels // 8, 8), wp.types.vector(8, wp.float32)),
-                wc.arr(product.view(product.shape[0], channels // 8, 8), wp.types.vector(8, wp.float16)), 8)
-    return wc.arr(out), wc.arr(product), 1
+        return (wc.karg(out.view(rows, channels // 8, 8), wp.types.vector(8, wp.float32)),
+                wc.karg(product.view(product.shape[0], channels // 8, 8), wp.types.vector(8, wp.float16)), 8)
+    return wc.karg(out), wc.karg(product), 1
 
 
 def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
@@ -196,7 +196,7 @@ def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference
     out_rows, product_rows, width = _pair_sum_rows(out, product)
     lanes = wc.channel_lanes(out, out.shape[1] // width)
     wc.launch(wc.sum_segment_rows, (out.shape[0], lanes),
-              [product_rows, wc.arr(row_start), wc.arr(rows), lanes, out_rows], out)
+              [product_rows, wc.karg(row_start), wc.karg(rows), lanes, out_rows], out)
 
 
 # The CPU driver's schedule ----------------------------------------------------------------------------------
