@@ -91,15 +91,14 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
         raise ValueError(f"tensor: Warp arrays have at most 4 dimensions, got shape {shape}")
     descriptor = _descriptor_type()(tensor.data_ptr(), 0, len(shape), shape, [s * size for s in strides])
     descriptor._tensor = tensor
-    descriptor._wp_type = _array_type(tensor.dtype, dtype, len(shape))  # what ``concrete`` resolves a generic by
+    # the (Warp dtype, rank) it stands for: what ``concrete`` resolves a generic kernel by
+    descriptor._wp_type = (warp().dtype_from_torch(tensor.dtype) if dtype is None else dtype, len(shape))
     return descriptor
 
 
-@functools.cache
-def _array_type(torch_dtype: torch.dtype, dtype: Any, ndim: int) -> Any:
-    """The Warp array type (dtype, ndim) a descriptor stands for, as a generic kernel's overload is keyed."""
-    wp = warp()
-    return wp.array(dtype=wp.dtype_from_torch(torch_dtype) if dtype is None else dtype, ndim=ndim)
+def _empty_like_type(dtype: Any, ndim: int) -> Any:
+    """An empty CPU ``wp.array`` of ``dtype`` and rank ``ndim`` (for type inference)."""
+    return warp().empty((0,) * ndim, dtype=dtype, device="cpu")
 
 
 _overloads: dict[tuple, Any] = {}
@@ -124,14 +123,9 @@ def concrete(kernel: Any, inputs: list[Any]) -> Any:
     key = (kernel, *map(_signature, inputs))
     found = _overloads.get(key)
     if found is None:
-        if any(hasattr(a, "_wp_type") for a in inputs):  # Warp infers no types from descriptors
-            wp = warp()
-            types = [a._wp_type if hasattr(a, "_wp_type") else
-                     wp.array(dtype=a.dtype, ndim=a.ndim) if isinstance(a, wp.array) else declared
-                     for a, declared in zip(inputs, kernel.adj.arg_types.values())]
-        else:
-            types = kernel.infer_argument_types(inputs)
-        found = _overloads[key] = kernel.add_overload(types)
+        # Warp infers no types from descriptors: an empty array of the same type stands in for each
+        stand_ins = [_empty_like_type(*a._wp_type) if hasattr(a, "_wp_type") else a for a in inputs]
+        found = _overloads[key] = kernel.add_overload(kernel.infer_argument_types(stand_ins))
     return found
 
 

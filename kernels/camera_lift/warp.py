@@ -384,6 +384,6 @@ def project_depth(points: torch.Tensor, batch_idx: torch.Tensor, params: torch.T
     height, width = image_size
     depth = torch.full((batch * cams * height * width,), torch.inf, dtype=torch.float32, device=points.device)
     wc.launch(project_kernel, points.shape[0] * cams,
-              [wc.arr(points), wc.arr(batch_idx), wc.arr(params), batch, cams, height, width, wc.arr(depth)], points)
+              [wc.karg(points), wc.karg(batch_idx), wc.karg(params), batch, cams, height, width, wc.karg(depth)], points)
     return depth.masked_fill_(depth == torch.inf, 0.0).view(batch, cams, height, width)
 

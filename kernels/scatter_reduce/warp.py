@@ -180,7 +180,7 @@ def _cpu_sum_kernel(width: int, scalar_name: str) -> Any:
 def _cpu_grouping(index: torch.Tensor, num_segments: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The rows grouped by segment in row order (a counting sort): (starts int32 [M + 1], order int32 [P])."""
     counts = torch.zeros(num_segments + 1, dtype=torch.int32)  # one more: starts[M] = the rows counted
-    wc.launch(count_rows, index.shape[0], [wc.arr(index), wc.arr(counts)], like)
+    wc.launch(count_rows, index.shape[0], [wc.karg(index), wc.karg(counts)], like)
     starts, _ = wc.exclusive_scan(counts, total=False)
     order = torch.empty(index.shape[0], dtype=torch.int32)
     filled = torch.zeros(num_segments, dtype=torch.int32)
@@ -225,9 +225,9 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
             if reduce == "sum":
                 return out, None
             counts = (starts[1:] - starts[:-1]).to(src.dtype)
-            wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
+            wc.launch(divide_rows, (num_segments, lanes), [wc.karg(counts), lanes, wc.karg(out)], src)
             return out, counts
-    a_src, a_index = wc.arr(src), wc.arr(index)
+    a_src, a_index = wc.karg(src), wc.karg(index)
     if reduce in ("sum", "mean"):
         out = torch.zeros((num_segments, channels), dtype=src.dtype, device=src.device)
         if go:
@@ -237,24 +237,24 @@ def segment_reduce(src: torch.Tensor, index: torch.Tensor, num_segments: int, re
             if src.device.type in wc.SORTED_GROUPING:
                 order, starts = wc.segment_order(index, num_segments)
                 wc.launch(wc.sum_segment_rows, (num_segments, vector_lanes),
-                          [src_vectors, wc.arr(starts), wc.arr(order), vector_lanes, out_vectors], src)
+                          [src_vectors, wc.karg(starts), wc.karg(order), vector_lanes, out_vectors], src)
             else:
                 wc.launch(add_rows, (rows, vector_lanes), [src_vectors, a_index, vector_lanes, out_vectors], src)
         if reduce == "sum":
             return out, None
         counts = torch.zeros(num_segments, dtype=src.dtype, device=src.device)
-        wc.launch(count_rows, rows, [a_index, wc.arr(counts)], src)
+        wc.launch(count_rows, rows, [a_index, wc.karg(counts)], src)
         if num_segments and channels:
-            wc.launch(divide_rows, (num_segments, lanes), [wc.arr(counts), lanes, wc.arr(out)], src)
+            wc.launch(divide_rows, (num_segments, lanes), [wc.karg(counts), lanes, wc.karg(out)], src)
         return out, counts
     if reduce == "max":
         out = torch.full((num_segments, channels), float("-inf"), dtype=src.dtype, device=src.device)
         argmax = torch.full((num_segments, channels), rows, dtype=torch.int64, device=src.device)
         if go:
-            wc.launch(max_rows, (rows, lanes), [a_src, a_index, lanes, wc.arr(out)], src)
-            wc.launch(argmax_rows, (rows, lanes), [a_src, a_index, wc.arr(out), lanes, wc.arr(argmax)], src)
+            wc.launch(max_rows, (rows, lanes), [a_src, a_index, lanes, wc.karg(out)], src)
+            wc.launch(argmax_rows, (rows, lanes), [a_src, a_index, wc.karg(out), lanes, wc.karg(argmax)], src)
         if num_segments and channels:
-            wc.launch(finish_max, (num_segments, lanes), [wc.arr(argmax), wp.int64(rows), lanes, wc.arr(out)], src)
+            wc.launch(finish_max, (num_segments, lanes), [wc.karg(argmax), wp.int64(rows), lanes, wc.karg(out)], src)
         return out, argmax
     raise ValueError(f"reduce: expected one of sum, mean, max, got {reduce!r}")
 
@@ -269,7 +269,7 @@ def gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     src_vectors, width = wc.row_vectors(src, vector_bytes)
     lanes = wc.channel_lanes(src, channels // width)
     wc.launch_sharded(gather_rows_kernel, index.shape[0], lanes,
-                      [src_vectors, wc.arr(index), lanes, wc.row_vectors(out, vector_bytes)[0]], src, grain=4096)
+                      [src_vectors, wc.karg(index), lanes, wc.row_vectors(out, vector_bytes)[0]], src, grain=4096)
     return out
 
 
@@ -280,5 +280,5 @@ def scatter_to_argmax(grad_out: torch.Tensor, argmax: torch.Tensor, num_rows: in
     if segments and channels:
         lanes = wc.channel_lanes(grad_out, channels)
         wc.launch_sharded(scatter_to_argmax_kernel, segments, lanes,
-                          [wc.arr(grad_out), wc.arr(argmax), lanes, wc.arr(grad_src)], grad_out, grain=256)
+                          [wc.karg(grad_out), wc.karg(argmax), lanes, wc.karg(grad_src)], grad_out, grain=256)
     return grad_src

@@ -259,9 +259,9 @@ def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
     num_tiles = -(-n // tile_rows)
     per_piece = torch.zeros((num_tiles, num_offsets), dtype=torch.int64)
     row_count = torch.zeros(n, dtype=torch.int64)
-    common = [wc.arr(table), tile_rows]
+    common = [wc.karg(table), tile_rows]
     cpu_parallel(lambda first, count: wc.launch(count_tile_pairs, count, common + [
-        first, wc.arr(per_piece), wc.arr(row_count)], table), num_tiles, min_rows=1)
+        first, wc.karg(per_piece), wc.karg(row_count)], table), num_tiles, min_rows=1)
     row_start = torch.zeros(n + 1, dtype=torch.int64)
     torch.cumsum(row_count, 0, out=row_start[1:])
     tile_start = torch.zeros(num_tiles + 1, dtype=torch.int64)
@@ -271,8 +271,8 @@ def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
     col = torch.empty_like(in_tiled)
     filled = torch.zeros(n, dtype=torch.int64)
     cpu_parallel(lambda first, count: wc.launch(fill_tile_pairs, count, common + [
-        first, wc.arr(piece_row), wc.arr(tile_start), wc.arr(row_start), wc.arr(filled), wc.arr(in_tiled),
-        wc.arr(col)], table), num_tiles, min_rows=1)
+        first, wc.karg(piece_row), wc.karg(tile_start), wc.karg(row_start), wc.karg(filled), wc.karg(in_tiled),
+        wc.karg(col)], table), num_tiles, min_rows=1)
     return in_tiled, col, per_piece, row_start
 
 

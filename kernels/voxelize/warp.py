@@ -43,8 +43,8 @@ def point_keys(points: torch.Tensor, batch_idx: torch.Tensor, range_min: tuple[f
     vec = _vec3(points.dtype)
     keys = torch.empty(points.shape[0], dtype=torch.int64, device=points.device)
     wc.launch(point_keys_kernel, points.shape[0],
-              [wc.arr(points), wc.arr(batch_idx), vec(*range_min), vec(*voxel_size), vec(x_size, y_size, z_size),
-               wp.vec3l(x_size, y_size, z_size), wc.arr(keys)], points)
+              [wc.karg(points), wc.karg(batch_idx), vec(*range_min), vec(*voxel_size), vec(x_size, y_size, z_size),
+               wp.vec3l(x_size, y_size, z_size), wc.karg(keys)], points)
     return keys
 
 
