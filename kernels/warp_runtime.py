@@ -64,15 +64,15 @@ def _descriptor_type() -> Any:
 
 
 @functools.cache
-def _element_layout(torch_dtype: torch.dtype, dtype: Any) -> tuple[int, tuple[int, ...]]:
-    """(bytes of one scalar, trailing shape an element consumes) of Warp ``dtype`` (None: torch_dtype's own)
-    over a tensor of ``torch_dtype``; TypeError where the scalar sizes differ."""
+def _element_layout(torch_dtype: torch.dtype, dtype: Any) -> tuple[int, tuple[int, ...], Any]:
+    """(bytes of one scalar, trailing shape an element consumes, the Warp dtype) of Warp ``dtype`` (None:
+    torch_dtype's own) over a tensor of ``torch_dtype``; TypeError where the scalar sizes differ."""
     wp = warp()
     dtype = wp.dtype_from_torch(torch_dtype) if dtype is None else dtype
     size = wp.types.type_size_in_bytes(getattr(dtype, "_wp_scalar_type_", dtype))
     if size != torch.empty(0, dtype=torch_dtype).element_size():
         raise TypeError(f"tensor: a {torch_dtype} tensor cannot be viewed as Warp {dtype}")
-    return size, tuple(getattr(dtype, "_shape_", ()))
+    return size, tuple(getattr(dtype, "_shape_", ())), dtype
 
 
 def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
@@ -80,7 +80,7 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     array types: 2-3x cheaper to build and to pass than ``array``'s ``wp.array`` (the launch skips its checks).
     Built here rather than by ``from_torch(return_ctype=True)`` (the same descriptor, a third of the host time:
     every op builds several per launch). It holds a reference to ``tensor``, as a ``wp.array`` does."""
-    size, inner = _element_layout(tensor.dtype, dtype)
+    size, inner, warp_dtype = _element_layout(tensor.dtype, dtype)
     shape, strides = tuple(tensor.shape), tensor.stride()
     if inner:
         k = len(inner)
@@ -92,7 +92,7 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     descriptor = _descriptor_type()(tensor.data_ptr(), 0, len(shape), shape, [s * size for s in strides])
     descriptor._tensor = tensor
     # the (Warp dtype, rank) it stands for: what ``concrete`` resolves a generic kernel by
-    descriptor._wp_type = (warp().dtype_from_torch(tensor.dtype) if dtype is None else dtype, len(shape))
+    descriptor._wp_type = (warp_dtype, len(shape))
     return descriptor
 
 
