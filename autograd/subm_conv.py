@@ -104,8 +104,9 @@ def build_kernel_map(coords: torch.Tensor, spatial_shape: Sequence[int], kernel_
     dil = _kernel_tuple("dilation", dilation, odd=False)
     n = coords.shape[0]
     if n:
-        upper = torch.tensor(shape, dtype=torch.int32, device=coords.device)
-        if bool(((coords < 0).any(1) | (coords[:, 1:] >= upper).any(1)).any()):  # one host sync
+        low, high = coords.aminmax(dim=0)
+        bounds = torch.cat((low, high)).tolist()  # one host sync, no copy to the device
+        if min(bounds[:4]) < 0 or any(h >= s for h, s in zip(bounds[5:], shape)):
             raise ValueError(f"coords: expected batch >= 0 and (z, y, x) inside spatial_shape {shape}")
     table, duplicates = kernel("subm_conv", "neighbors", current_backend(backend))(coords, shape, size, dil)
     centre = table.shape[0] // 2
