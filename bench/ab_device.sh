@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# A/B of two commits in one call on the GPU machine (see ../shared/device/README.md), after Warp is in /tmp/site
+# (and spconv / Taichi where their rows are wanted). On this machine first:
+#   rm -rf ab_base && mkdir ab_base && git archive BASE_COMMIT | tar -x -C ab_base   # git-ignored
+# then on the device, with carry [..., "ab_base"]: bash bench/ab_device.sh   (logs under $OUT: NAME_{old,new}.log)
+# AB_RUNS (space-separated: subm32 subm16 lift scan) picks the benchmarks; AB_ROUNDS (default 2) how often each pair
+# of old / new processes takes turns. "old" runs ab_base's package and bench scripts, "new" the working tree's.
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+[ -d ab_base ] || { echo "ab_base/ missing: git archive the base commit into it first"; exit 1; }
+rm -rf /tmp/proj /tmp/proj_old
+for target in proj:. proj_old:./ab_base; do
+  PYTHONPATH=/tmp/site python3 -m pip install -q --no-deps --no-build-isolation --no-index \
+    --target "/tmp/${target%%:*}" "${target#*:}" || exit 1
+done
+nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
+run() {  # run NAME TIMEOUT ARGS...: the bench script ARGS[0] with the rest, old then new, AB_ROUNDS times
+  local name=$1 limit=$2 script=$3
+  shift 3
+  for _ in $(seq "${AB_ROUNDS:-2}"); do
+    for side in old new; do
+      if [ "$side" = old ]; then path=/tmp/proj_old:/tmp/site; dir=ab_base/bench; else path=/tmp/proj:/tmp/site; dir=bench; fi
+      echo "== $name $side" | tee -a "$OUT/${name}_$side.log"
+      PYTHONPATH=$path timeout "$limit" python3 "$dir/$script" "$@" >> "$OUT/${name}_$side.log" 2>&1
+      tail -n 12 "$OUT/${name}_$side.log"
+    done
+  done
+}
+for name in ${AB_RUNS:-subm32 subm16 lift}; do
+  case $name in
+    subm32) run subm32 100 bench_subm_conv.py --device cuda --no-idle-wait --keep 0.35 --dtype float32 --backends warp reference ;;
+    subm16) run subm16 100 bench_subm_conv.py --device cuda --no-idle-wait --keep 0.35 --dtype float16 --backends warp reference ;;
+    lift) run lift 60 bench_camera_lift.py --device cuda --backends warp reference ;;
+    scan) run scan 120 bench_selective_scan.py --device cuda --shape 37 256 4096 16 --layout time-major --backends warp ;;
+    *) echo "unknown run $name" ;;
+  esac
+done
+exit 0
