@@ -237,7 +237,7 @@ class BucketedPairs(NamedTuple):
     block padded to its bucket's longest, so that one batched GEMM serves a bucket (6 instead of 26 GEMMs a pass
     on the issue's LiDAR workload, with 2.5 % padding rows). ``rulebook``: the padded pair list (``starts`` delimit
     the padded blocks; padding rows have in_index 0 and out_index -1; ``cache["valid_ends"]`` ends each block's
-    real rows, ``cache["real_cuts"]`` holds (first, end) of each block's real rows, flat); ``offsets`` int64
+    real rows, ``cache["real_rows"]`` holds them as slices); ``offsets`` int64
     [blocks]: each block's offset; ``buckets``: (first row, first block, blocks, rows per block) per bucket, host
     ints; ``real`` bool [R]: the rows that are pairs, not padding; ``out_rows`` int64 [R]: out_index with padding
     at row 0, a gather index (what padding rows gather is never used)."""
@@ -281,7 +281,7 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
     out_index = torch.where(real, outputs, -1) if padded_rows else at
     out_rows = torch.where(real, outputs, 0) if padded_rows else at
     cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1],
-             "real_cuts": tuple(i for b in blocks for i in (b[0], b[0] + b[2]))}
+             "real_rows": tuple(slice(b[0], b[0] + b[2]) for b in blocks)}
     padded = Rulebook(rulebook.neighbors, in_index, out_index, tuple(b[0] for b in blocks) + (padded_rows,), cache)
     found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real, out_rows)
     return found
@@ -367,10 +367,8 @@ def _block_weight_grads(x_rows: torch.Tensor, g_rows: torch.Tensor, pairs: Bucke
             torch.bmm(x_rows[span].view(count, rows, c_in).transpose(1, 2), g_rows[span].view(count, rows, c_out),
                       out=blocks[block:block + count])
         return blocks
-    cuts = pairs.rulebook.cache["real_cuts"]  # block i's real rows: piece 2i + 1
-    for x_block, g_block, out in zip(x_rows.tensor_split(cuts)[1::2], g_rows.tensor_split(cuts)[1::2],
-                                     blocks.unbind(0)):
-        torch.mm(x_block.T, g_block, out=out)
+    for rows, out in zip(pairs.rulebook.cache["real_rows"], blocks.unbind(0)):
+        torch.mm(x_rows[rows].T, g_rows[rows], out=out)
     return blocks
 
 
