@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from collections.abc import Iterator
 from typing import Any
 
@@ -102,6 +103,11 @@ def _empty_like_type(dtype: Any, ndim: int) -> Any:
 
 
 _overloads: dict[tuple, Any] = {}
+_checked: set[tuple] = set()
+# Descriptors skip Warp's launch-time type checks. With this on (the test suite turns it on; UNILION_CHECK_LAUNCHES=1
+# elsewhere), every concrete kernel's descriptor arguments are checked against its declared array types, once per
+# argument signature; a generic kernel's overload resolution checks them anyway.
+CHECK_DESCRIPTORS = os.environ.get("UNILION_CHECK_LAUNCHES") == "1"
 
 
 def _signature(arg: Any) -> Any:
@@ -119,6 +125,8 @@ def concrete(kernel: Any, inputs: list[Any]) -> Any:
     on every launch (about 25 us of host time), and takes no descriptors. Not thread-safe on a first call: resolve
     before launching from threads."""
     if not kernel.is_generic:
+        if CHECK_DESCRIPTORS:
+            _check_descriptors(kernel, inputs)
         return kernel
     key = (kernel, *map(_signature, inputs))
     found = _overloads.get(key)
@@ -127,6 +135,24 @@ def concrete(kernel: Any, inputs: list[Any]) -> Any:
         stand_ins = [_empty_like_type(*a._wp_type) if hasattr(a, "_wp_type") else a for a in inputs]
         found = _overloads[key] = kernel.add_overload(kernel.infer_argument_types(stand_ins))
     return found
+
+
+def _check_descriptors(kernel: Any, inputs: list[Any]) -> None:
+    """TypeError where a descriptor's (dtype, rank) differs from the kernel's declared array argument."""
+    key = (kernel, *map(_signature, inputs))
+    if key in _checked:
+        return
+    wp = warp()
+    types = wp.types
+    for (name, declared), arg in zip(kernel.adj.arg_types.items(), inputs):
+        found = getattr(arg, "_wp_type", None)
+        if found is None:
+            continue
+        dtype, ndim = found
+        if not (isinstance(declared, wp.array) and declared.ndim == ndim and types.types_equal(declared.dtype, dtype)):
+            raise TypeError(f"{kernel.key}: argument '{name}' expects {declared}, got a descriptor of {ndim}-d "
+                            f"{types.type_repr(dtype)}")
+    _checked.add(key)
 
 
 def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int | None = None) -> None:

@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from unilion.bench.workloads import one_thread
-from unilion.kernels import BACKENDS
+from unilion.kernels import BACKENDS, warp_runtime
+
+warp_runtime.CHECK_DESCRIPTORS = True  # every launch's descriptors against its kernel's declared types
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

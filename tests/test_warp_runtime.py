@@ -88,3 +88,19 @@ def test_generic_kernel_overload_from_descriptors(device):
     assert warp_runtime.concrete(gather_rows, wide) is not overload
     wc.launch(gather_rows, (3, 1), descriptors, src)
     assert torch.equal(out, src[index])
+
+
+def test_descriptor_of_the_wrong_type_is_rejected_before_launch():
+    """With ``CHECK_DESCRIPTORS`` (on in the tests), a descriptor whose dtype or rank differs from the concrete
+    kernel's declared argument raises TypeError naming the argument, and the output stays untouched."""
+    shape_xyz = wc.wp.vec3l(7, 5, 3)
+    keys = torch.arange(6, dtype=torch.int64)
+    coords = torch.full((6, 4), -1, dtype=torch.int32)
+    assert warp_runtime.CHECK_DESCRIPTORS
+    with pytest.raises(TypeError, match="'keys'"):
+        wc.launch(wc.decode_keys, 6, [wc.karg(keys.int()), shape_xyz, wc.karg(coords)], keys)
+    with pytest.raises(TypeError, match="'coords'"):
+        wc.launch(wc.decode_keys, 6, [wc.karg(keys), shape_xyz, wc.karg(coords.view(-1))], keys)
+    assert bool((coords == -1).all())
+    wc.launch(wc.decode_keys, 6, [wc.karg(keys), shape_xyz, wc.karg(coords)], keys)
+    assert bool((coords[:, 3] == torch.arange(6)).all())
