@@ -237,8 +237,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sweeps", type=int, default=10, help="past LiDAR sweeps per frame (0-10)")
     parser.add_argument("--azimuth-steps", type=int, default=1084, help="LiDAR firings per revolution")
     parser.add_argument("--no-modules", action="store_true", help="time only the whole backbone")
-    parser.add_argument("--checkpoint", action="store_true",
-                        help="activation checkpointing per 3D-backbone block (UniLIONBackbone.checkpoint_blocks)")
+    parser.add_argument("--checkpoint", action=argparse.BooleanOptionalAction, default=None,
+                        help="activation checkpointing per 3D-backbone block on / off (UniLIONBackbone.checkpoint_blocks;"
+                             " default: as the config's backbone3d.checkpoint_blocks)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
@@ -267,7 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     found = bench_one(model, frames, inputs, device, repeat, args.warmup, not args.no_modules)
                 for row in found:
                     row.update(config=model.config.name, inputs=inputs, batch=batch_size, backend=backend, device=card,
-                               repeat=repeat, checkpoint=args.checkpoint)
+                               repeat=repeat, checkpoint=model.checkpoint_blocks)
                 print(markdown(found), flush=True)
                 print(f"counts: {found[0]['counts']}", flush=True)
                 rows.extend(found)

@@ -163,6 +163,9 @@ class Backbone3DConfig:
     output_window: tuple[int, int, int] = (13, 13, 2)
     output_group_size: int = 256
     drop_path: float = 0.2
+    # recompute each block in the backward instead of keeping its activations (training memory; the model's
+    # ``checkpoint_blocks`` switch starts from this)
+    checkpoint_blocks: bool = False
     mamba: MambaConfig = field(default_factory=MambaConfig)
     voxel_generation: VoxelGenerationConfig = field(default_factory=VoxelGenerationConfig)
 

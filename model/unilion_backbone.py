@@ -73,7 +73,7 @@ class UniLIONBackbone(nn.Module):
     (slots also reset by themselves on a new scene, a gap > ``temporal.max_gap`` or a sequence start).
     """
 
-    def __init__(self, config: ModelConfig, checkpoint_blocks: bool = False) -> None:
+    def __init__(self, config: ModelConfig, checkpoint_blocks: bool | None = None) -> None:
         super().__init__()
         self.config = config
         self.lidar = LidarEncoder.from_config(config)
@@ -84,7 +84,8 @@ class UniLIONBackbone(nn.Module):
         self.height_compression = HeightCompression(config.dim, config.output_z)
         self.bev = BEVBackbone.from_config(config)
         self.out_channels = self.bev.out_channels
-        self.checkpoint_blocks = checkpoint_blocks
+        if checkpoint_blocks is not None:  # None: as the config's backbone3d.checkpoint_blocks
+            self.checkpoint_blocks = checkpoint_blocks
 
     @property
     def checkpoint_blocks(self) -> bool:
@@ -99,8 +100,9 @@ class UniLIONBackbone(nn.Module):
 
     @classmethod
     def from_config(cls, config: ModelConfig | str | Path, overrides: dict | None = None,
-                    checkpoint_blocks: bool = False) -> UniLIONBackbone:
-        """From a ``ModelConfig`` or a config name / YAML path (``load_config``, with ``overrides``)."""
+                    checkpoint_blocks: bool | None = None) -> UniLIONBackbone:
+        """From a ``ModelConfig`` or a config name / YAML path (``load_config``, with ``overrides``);
+        ``checkpoint_blocks`` None keeps the config's ``backbone3d.checkpoint_blocks``."""
         if not isinstance(config, ModelConfig):
             config = load_config(config, overrides)
         elif overrides:

@@ -76,7 +76,7 @@ class UniLIONBackbone3D(nn.Module):
                  drop_path: float = 0.2, drop_path_schedule: str = "constant", generation_ratio: float = 0.2,
                  generation_offsets: Sequence[Sequence[int]] = DIFFUSION_OFFSETS,
                  operator: str | OperatorFactory = "mamba", operator_kwargs: Mapping[str, Any] | None = None,
-                 pos_norm: str = "batch") -> None:
+                 pos_norm: str = "batch", checkpoint_blocks: bool = False) -> None:
         super().__init__()
         self.sparse_shape = _int_tuple("sparse_shape", sparse_shape, 3)
         num_blocks = len(windows) if num_blocks is None else int(num_blocks)
@@ -115,9 +115,9 @@ class UniLIONBackbone3D(nn.Module):
                                                 generation_offsets=generation_offsets) for _ in range(num_blocks))
         self.out_layer = UniLIONLayer(dim, output_window, output_group_size, output_shifted, operator, operator_kwargs,
                                       rates[-2:])
-        # Activation checkpointing per block (set by the owner, e.g. UniLIONBackbone): a block's activations are
-        # recomputed in the backward instead of kept (GBs per block at the paper grid).
-        self.checkpoint_blocks = False
+        # Activation checkpointing per block (a switch; the owner, e.g. UniLIONBackbone, may flip it): a block's
+        # activations are recomputed in the backward instead of kept (GBs per block at the paper grid).
+        self.checkpoint_blocks = bool(checkpoint_blocks)
 
     @property
     def out_spatial_shape(self) -> tuple[int, int, int]:

@@ -58,7 +58,8 @@ def test_paper_variants_differ_only_where_named():
     lc, lct = config_to_dict(load_config("paper_lc")), config_to_dict(load_config("paper_lct"))
     diff = {(section, key) for section in lc if isinstance(lc[section], dict)
             for key in lc[section] if lc[section][key] != lct[section][key]}
-    assert diff == {("camera", "backbone"), ("camera", "image_size"), ("temporal", "enabled")}
+    assert diff == {("camera", "backbone"), ("camera", "image_size"), ("temporal", "enabled"),
+                    ("backbone3d", "checkpoint_blocks")}  # LCT's batch-2 training step: 24.6 instead of 44.8 GB
 
 
 def test_tiny_keeps_every_component_at_small_size():
@@ -97,6 +98,7 @@ def test_unknown_keys_name_the_key(overrides, key):
     ({"bev": {"upsample_strides": [1, 1, 2]}}, r"bev\.upsample_strides: levels end at different strides"),
     ({"temporal": {"max_gap": 0}}, r"temporal\.max_gap"),
     ({"camera": {"weights": 3}}, r"camera\.weights: expected a string"),
+    ({"backbone3d": {"checkpoint_blocks": 1}}, r"backbone3d\.checkpoint_blocks: expected true or false"),
 ])
 def test_bad_values_raise_naming_the_key(overrides, message):
     with pytest.raises(ValueError, match=message):
@@ -159,3 +161,17 @@ def test_package_data_ships_every_yaml():
     assert {f"{n}.yaml" for n in SHIPPED} <= {Path(f).name for f in files}
     assert all(any(fnmatch.fnmatch(f, pat) for pat in patterns) for f in files)
     assert "pyyaml" in " ".join(project["project"]["dependencies"]).lower()
+
+
+def test_block_checkpointing_follows_the_config_unless_overridden():
+    """paper_lct checkpoints its 3D blocks by default (its batch-2 training step fits 40 GB that way); the model's
+    switch starts from the config and an explicit argument wins."""
+    from unilion.model.unilion_backbone import UniLIONBackbone
+
+    assert load_config("paper_lct").backbone3d.checkpoint_blocks
+    assert not any(load_config(name).backbone3d.checkpoint_blocks for name in ("paper_lc", "tiny"))
+    on = {"backbone3d": {"checkpoint_blocks": True}}
+    assert UniLIONBackbone.from_config("tiny", overrides=on).checkpoint_blocks
+    assert not UniLIONBackbone.from_config("tiny", overrides=on, checkpoint_blocks=False).checkpoint_blocks
+    assert UniLIONBackbone.from_config("tiny", checkpoint_blocks=True).checkpoint_blocks
+    assert not UniLIONBackbone.from_config("tiny").checkpoint_blocks
