@@ -3,7 +3,8 @@
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
 # STEPS (space-separated: tests ops scan mixer subm lift profile backbone backbone_ckpt backbone_ref) picks a subset
-# (backbone_ckpt: batch 2 with block checkpointing, for the 40 GB target; BACKBONE_CONFIGS / BACKBONE_BATCHES /
+# (backbone: block checkpointing as each config sets it, paper_lct on, BACKBONE_ARGS=--no-checkpoint for none;
+# backbone_ckpt: batch 2 with block checkpointing, for the 40 GB target; BACKBONE_CONFIGS / BACKBONE_BATCHES /
 # BACKBONE_TAG / BACKBONE_REF_REPEAT narrow the backbone steps and name their files); SCAN_BACKENDS the scan's backends
 # (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
 # SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times; SCAN_ARGS more bench arguments
