@@ -89,6 +89,20 @@ def rank_by_bitmap(keys: wp.array(dtype=wp.int64), words: wp.array(dtype=wp.uint
         inverse[i] = wp.int64(-1)
 
 
+@wp.func
+def insert_key(table: wp.array(dtype=wp.int64), mask: wp.int64, key: wp.int64) -> wp.int64:
+    """Insert a non-negative ``key`` (linear probing, CAS) into a table with a free slot; returns its slot."""
+    slot = wp.int64(-1)
+    probe = hash_slot(key, mask)
+    while slot < wp.int64(0):
+        previous = wp.atomic_cas(table, probe, EMPTY, key)
+        if previous == EMPTY or previous == key:
+            slot = probe
+        else:
+            probe = (probe + wp.int64(1)) & mask
+    return slot
+
+
 @wp.kernel
 def hash_insert(keys: wp.array(dtype=wp.int64), table: wp.array(dtype=wp.int64), mask: wp.int64,
                 slot_of: wp.array(dtype=wp.int64)):
@@ -97,13 +111,7 @@ def hash_insert(keys: wp.array(dtype=wp.int64), table: wp.array(dtype=wp.int64),
     key = keys[i]
     slot = wp.int64(-1)
     if key >= wp.int64(0):
-        probe = hash_slot(key, mask)
-        while slot < wp.int64(0):
-            previous = wp.atomic_cas(table, probe, EMPTY, key)
-            if previous == EMPTY or previous == key:
-                slot = probe
-            else:
-                probe = (probe + wp.int64(1)) & mask
+        slot = insert_key(table, mask, key)
     slot_of[i] = slot
 
 

@@ -1,7 +1,7 @@
 """Warp submanifold convolution: the neighbour table from a CAS hash set over the voxel keys, and the row
 gathers and per-output sums around the GEMMs on CUDA (GEMMs are torch's: cuBLAS / MKL).
 
-Neighbour table: insert every voxel's linear key (``warp_common.hash_insert``), record each slot's voxel,
+Neighbour table: insert every voxel's linear key (``warp_common.insert_key``), record each slot's voxel,
 then one lookup per (voxel, offset) for the K // 2 offsets before the centre only: a hit of voxel i from
 output n through offset o is also the pair (input n, output i) of the mirror offset K - 1 - o, written
 by the same thread (no two threads write one entry when coords are unique). On the CPU the lookups are
@@ -48,9 +48,23 @@ def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) 
 
 
 @wp.kernel
-def claim_slots(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32)):
+def insert_voxels(coords: wp.array2d(dtype=wp.int32), shape_xyz: wp.vec3l, table: wp.array(dtype=wp.int64),
+                  mask: wp.int64, slot_of: wp.array(dtype=wp.int64)):
+    """Insert voxel i's linear key ((b * Z + z) * Y + y) * X + x (coords inside the grid); slot_of[i] = its slot."""
+    i = wp.tid()
+    key = ((wp.int64(coords[i, 0]) * shape_xyz[2] + wp.int64(coords[i, 1])) * shape_xyz[1]
+           + wp.int64(coords[i, 2])) * shape_xyz[0] + wp.int64(coords[i, 3])
+    slot_of[i] = wc.insert_key(table, mask, key)
+
+
+@wp.kernel
+def claim_slots(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32), centre: int,
+                neighbors: wp.array2d(dtype=wp.int32)):
+    """owner[slot] = a voxel inserted there (the last writer among duplicates); the centre offset's row of the
+    table: every voxel its own neighbour."""
     i = wp.tid()
     owner[slot_of[i]] = i
+    neighbors[centre, i] = i
 
 
 @wp.kernel
@@ -97,12 +111,6 @@ def lookup_neighbors(coords: wp.array2d(dtype=wp.int32), table: wp.array(dtype=w
                     probe = (probe + wp.int64(1)) & mask
 
 
-@wp.kernel
-def identity_row(row: int, neighbors: wp.array2d(dtype=wp.int32)):
-    n = wp.tid()
-    neighbors[row, n] = n
-
-
 def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3
               ) -> tuple[torch.Tensor, torch.Tensor]:
     """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords: an int64 [1]
@@ -115,18 +123,15 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
         return table_out, torch.zeros(1, dtype=torch.int64, device=device)
     coords = coords.contiguous()
     z_size, y_size, x_size = spatial_shape
-    keys = torch.empty(n, dtype=torch.int64, device=device)
-    wc.launch(wc.linear_keys, n, [wc.karg(coords), wp.vec3l(1, 1, 1), wp.vec3l(x_size, y_size, z_size),
-                                  wc.karg(keys)], coords)
     capacity = table_capacity(n)
     table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
     slot_of = torch.empty(n, dtype=torch.int64, device=device)
-    wc.launch(wc.hash_insert, n, [wc.karg(keys), wc.karg(table), capacity - 1, wc.karg(slot_of)], coords)
+    wc.launch(insert_voxels, n, [wc.karg(coords), wp.vec3l(x_size, y_size, z_size), wc.karg(table), capacity - 1,
+                                 wc.karg(slot_of)], coords)
     owner = torch.full((capacity,), -1, dtype=torch.int32, device=device)
-    wc.launch(claim_slots, n, [wc.karg(slot_of), wc.karg(owner)], coords)
+    wc.launch(claim_slots, n, [wc.karg(slot_of), wc.karg(owner), num_offsets // 2, wc.karg(table_out)], coords)
     duplicates = torch.zeros(1, dtype=torch.int32, device=device)
     wc.launch(count_duplicates, n, [wc.karg(slot_of), wc.karg(owner), wc.karg(duplicates)], coords)
-    wc.launch(identity_row, n, [num_offsets // 2, wc.karg(table_out)], coords)
     if num_offsets > 1:
         # CUDA: a thread per (voxel, offset). CPU: all offsets of a voxel per thread (~25% faster), and the
         # voxels split over a few concurrent launches (no two threads write one entry).
