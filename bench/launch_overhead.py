@@ -32,6 +32,11 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
     shape_xyz = wp.vec3l(4, 4, 4)
     generic = [wc.arr(src), wc.arr(index), 1, wc.arr(out)]
     warp_device = warp_runtime.device_of(src)
+    counts = torch.randint(0, 32, (10_000,), dtype=torch.int32, device=device)
+
+    def torch_exclusive_scan() -> None:
+        inclusive = torch.cumsum(counts, 0, dtype=torch.int32)
+        inclusive - counts
 
     return {
         "torch index_select (out=)": lambda: torch.index_select(src, 0, index, out=out),
@@ -45,6 +50,9 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
             stream=warp_runtime.stream_of(src)),
         "warp generic kernel, prebuilt wp.arrays, Warp's overload lookup": lambda: wp.launch(
             gather_rows, dim=(8, 1), inputs=generic, device=warp_device, stream=warp_runtime.stream_of(src)),
+        "exclusive scan of 10,000 int32, Warp's array_scan (warp_common.exclusive_scan, no total)": lambda:
+            wc.exclusive_scan(counts, total=False),
+        "exclusive scan of 10,000 int32, torch.cumsum and a subtraction": torch_exclusive_scan,
         "warp_runtime.stream_of alone": lambda: warp_runtime.stream_of(src),
         "wc.karg alone (one descriptor)": lambda: wc.karg(src),
     }
