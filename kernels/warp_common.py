@@ -161,16 +161,22 @@ def decode_keys(keys: wp.array(dtype=wp.int64), shape_xyz: wp.vec3l, coords: wp.
     coords[i, 0] = wp.int32(rest / shape_xyz[2])
 
 
-@wp.kernel
-def linear_keys(coords: wp.array2d(dtype=wp.int32), scale_xyz: wp.vec3l, shape_xyz: wp.vec3l,
-                keys: wp.array(dtype=wp.int64)):
-    """Key of (b, z // sz, y // sy, x // sx) on the grid shape_xyz = (X, Y, Z) (coords are >= 0)."""
-    i = wp.tid()
+@wp.func
+def coords_key(coords: wp.array2d(dtype=wp.int32), i: int, scale_xyz: wp.vec3l, shape_xyz: wp.vec3l) -> wp.int64:
+    """Key of row i's (b, z // sz, y // sy, x // sx) on the grid shape_xyz = (X, Y, Z) (coords are >= 0)."""
     b = wp.int64(coords[i, 0])
     z = wp.int64(coords[i, 1]) / scale_xyz[2]
     y = wp.int64(coords[i, 2]) / scale_xyz[1]
     x = wp.int64(coords[i, 3]) / scale_xyz[0]
-    keys[i] = ((b * shape_xyz[2] + z) * shape_xyz[1] + y) * shape_xyz[0] + x
+    return ((b * shape_xyz[2] + z) * shape_xyz[1] + y) * shape_xyz[0] + x
+
+
+@wp.kernel
+def linear_keys(coords: wp.array2d(dtype=wp.int32), scale_xyz: wp.vec3l, shape_xyz: wp.vec3l,
+                keys: wp.array(dtype=wp.int64)):
+    """``coords_key`` of every row."""
+    i = wp.tid()
+    keys[i] = coords_key(coords, i, scale_xyz, shape_xyz)
 
 
 @wp.kernel

@@ -77,8 +77,9 @@ def _element_layout(torch_dtype: torch.dtype, dtype: Any) -> tuple[int, tuple[in
 
 
 def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
-    """A zero-copy Warp array descriptor over ``tensor`` for a launch of a kernel with concrete (not ``Any``)
-    array types: 2-3x cheaper to build and to pass than ``array``'s ``wp.array`` (the launch skips its checks).
+    """A zero-copy Warp array descriptor over ``tensor`` for a launch (of a generic kernel too, through
+    ``concrete``): 2-3x cheaper to build and to pass than ``array``'s ``wp.array`` (the launch skips its checks;
+    ``CHECK_DESCRIPTORS`` restores them).
     Built here rather than by ``from_torch(return_ctype=True)`` (the same descriptor, a third of the host time:
     every op builds several per launch). It holds a reference to ``tensor``, as a ``wp.array`` does."""
     size, inner, warp_dtype = _element_layout(tensor.dtype, dtype)

@@ -50,11 +50,9 @@ def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) 
 @wp.kernel
 def insert_voxels(coords: wp.array2d(dtype=wp.int32), shape_xyz: wp.vec3l, table: wp.array(dtype=wp.int64),
                   mask: wp.int64, slot_of: wp.array(dtype=wp.int64)):
-    """Insert voxel i's linear key ((b * Z + z) * Y + y) * X + x (coords inside the grid); slot_of[i] = its slot."""
+    """Insert voxel i's linear key (coords inside the grid); slot_of[i] = its slot."""
     i = wp.tid()
-    key = ((wp.int64(coords[i, 0]) * shape_xyz[2] + wp.int64(coords[i, 1])) * shape_xyz[1]
-           + wp.int64(coords[i, 2])) * shape_xyz[0] + wp.int64(coords[i, 3])
-    slot_of[i] = wc.insert_key(table, mask, key)
+    slot_of[i] = wc.insert_key(table, mask, wc.coords_key(coords, i, wp.vec3l(1, 1, 1), shape_xyz))
 
 
 @wp.kernel
