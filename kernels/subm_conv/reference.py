@@ -240,7 +240,7 @@ class BucketedPairs(NamedTuple):
     real rows, ``cache["real_rows"]`` holds them as slices); ``offsets`` int64
     [blocks]: each block's offset; ``buckets``: (first row, first block, blocks, rows per block) per bucket, host
     ints; ``real`` bool [R]: the rows that are pairs, not padding; ``out_rows`` int64 [R]: out_index with padding
-    at row 0, a gather index (what padding rows gather is never used)."""
+    at row 0, a gather index (the weight gradient zeroes or skips what padding rows gather)."""
 
     rulebook: Rulebook
     offsets: torch.Tensor
@@ -351,7 +351,7 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
 
 def _block_weight_grads(x_rows: torch.Tensor, g_rows: torch.Tensor, pairs: BucketedPairs) -> torch.Tensor:
     """Each block's x^T g [blocks, C_in, C_out] (x_rows' dtype) over its real rows; x_rows [R, C_in], g_rows
-    [R, C_out] in ``pairs``' padded layout (x_rows' padding rows are overwritten).
+    [R, C_out] in ``pairs``' padded layout (half types: x_rows' padding rows are zeroed here).
 
     float32 / float64: one GEMM a block over its real rows, for cuBLAS splits this long reduction (K = the block's
     pairs, a C_in x C_out output) over the card in a plain GEMM but not in a batched one (H100, 2026-12-14, the
