@@ -53,11 +53,10 @@ def word_popcounts(words: wp.array(dtype=wp.uint32), counts: wp.array(dtype=wp.i
     counts[w] = popcount(words[w])
 
 
-@wp.kernel
-def emit_set_bits(words: wp.array(dtype=wp.uint32), offsets: wp.array(dtype=wp.int32),
+@wp.func
+def emit_set_bits(w: int, words: wp.array(dtype=wp.uint32), offsets: wp.array(dtype=wp.int32),
                   keys_out: wp.array(dtype=wp.int64)):
-    """Write the index of every set bit, in ascending order, from its word's offset on."""
-    w = wp.tid()
+    """Write the index of every set bit of word ``w``, in ascending order, from the word's offset on."""
     word = words[w]
     position = offsets[w]
     while word != wp.uint32(0):
@@ -76,17 +75,22 @@ def bit_rank(key: wp.int64, words: wp.array(dtype=wp.uint32), offsets: wp.array(
 
 
 @wp.kernel
-def rank_by_bitmap(keys: wp.array(dtype=wp.int64), words: wp.array(dtype=wp.uint32),
-                   offsets: wp.array(dtype=wp.int32), inverse: wp.array(dtype=wp.int64),
-                   counts: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    key = keys[i]
-    if key >= wp.int64(0):
-        rank = bit_rank(key, words, offsets)
-        inverse[i] = rank
-        wp.atomic_add(counts, wp.int32(rank), 1)
-    else:
-        inverse[i] = wp.int64(-1)
+def emit_and_rank(keys: wp.array(dtype=wp.int64), words: wp.array(dtype=wp.uint32),
+                  offsets: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64),
+                  inverse: wp.array(dtype=wp.int64), counts: wp.array(dtype=wp.int32)):
+    """One launch over max(words, keys) threads: thread t emits word t's set bits into ``unique`` (ascending) and
+    ranks key t among them (``inverse``, -1 for a negative key; ``counts`` per unique key, zeroed before)."""
+    t = wp.tid()
+    if t < words.shape[0]:
+        emit_set_bits(t, words, offsets, unique)
+    if t < keys.shape[0]:
+        key = keys[t]
+        if key >= wp.int64(0):
+            rank = bit_rank(key, words, offsets)
+            inverse[t] = rank
+            wp.atomic_add(counts, wp.int32(rank), 1)
+        else:
+            inverse[t] = wp.int64(-1)
 
 
 @wp.func

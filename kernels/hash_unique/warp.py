@@ -60,11 +60,11 @@ def bitmap_ranks(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.
 def _unique_dense(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     words, offsets, m = bitmap_ranks(keys, max_key)
     unique = torch.empty(m, dtype=torch.int64, device=keys.device)
-    wc.launch(wc.emit_set_bits, words.shape[0], [wc.karg(words, wc.wp.uint32), wc.karg(offsets), wc.karg(unique)], keys)
     inverse = torch.empty_like(keys)
     counts = torch.zeros(m, dtype=torch.int32, device=keys.device)
-    wc.launch(wc.rank_by_bitmap, keys.shape[0],
-              [wc.karg(keys), wc.karg(words, wc.wp.uint32), wc.karg(offsets), wc.karg(inverse), wc.karg(counts)], keys)
+    wc.launch(wc.emit_and_rank, max(words.shape[0], keys.shape[0]),
+              [wc.karg(keys), wc.karg(words, wc.wp.uint32), wc.karg(offsets), wc.karg(unique), wc.karg(inverse),
+               wc.karg(counts)], keys)
     return unique, inverse, counts
 
 
