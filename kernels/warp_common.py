@@ -54,14 +54,31 @@ def word_popcounts(words: wp.array(dtype=wp.uint32), counts: wp.array(dtype=wp.i
 
 
 @wp.func
+def write_coords(key: wp.int64, shape_xyz: wp.vec3l, coords: wp.array2d(dtype=wp.int32), i: int):
+    """coords[i] = (b, z, y, x) int32 of ``key`` on a grid of shape_xyz = (X, Y, Z)."""
+    x = key % shape_xyz[0]
+    rest = key / shape_xyz[0]
+    y = rest % shape_xyz[1]
+    rest = rest / shape_xyz[1]
+    coords[i, 3] = wp.int32(x)
+    coords[i, 2] = wp.int32(y)
+    coords[i, 1] = wp.int32(rest % shape_xyz[2])
+    coords[i, 0] = wp.int32(rest / shape_xyz[2])
+
+
+@wp.func
 def emit_set_bits(w: int, words: wp.array(dtype=wp.uint32), offsets: wp.array(dtype=wp.int32),
-                  keys_out: wp.array(dtype=wp.int64)):
-    """Write the index of every set bit of word ``w``, in ascending order, from the word's offset on."""
+                  keys_out: wp.array(dtype=wp.int64), shape_xyz: wp.vec3l, coords: wp.array2d(dtype=wp.int32)):
+    """Write the index of every set bit of word ``w``, in ascending order, from the word's offset on; also as
+    coords on the grid shape_xyz where ``coords`` has rows."""
     word = words[w]
     position = offsets[w]
     while word != wp.uint32(0):
         lowest = word & (~word + ONE)
-        keys_out[position] = wp.int64(w) * wp.int64(32) + wp.int64(popcount(lowest - ONE))
+        key = wp.int64(w) * wp.int64(32) + wp.int64(popcount(lowest - ONE))
+        keys_out[position] = key
+        if coords.shape[0] > 0:
+            write_coords(key, shape_xyz, coords, position)
         position += 1
         word = word ^ lowest
 
@@ -76,13 +93,15 @@ def bit_rank(key: wp.int64, words: wp.array(dtype=wp.uint32), offsets: wp.array(
 
 @wp.kernel
 def emit_and_rank(keys: wp.array(dtype=wp.int64), words: wp.array(dtype=wp.uint32),
-                  offsets: wp.array(dtype=wp.int32), unique: wp.array(dtype=wp.int64),
-                  inverse: wp.array(dtype=wp.int64), counts: wp.array(dtype=wp.int32)):
-    """One launch over max(words, keys) threads: thread t emits word t's set bits into ``unique`` (ascending) and
-    ranks key t among them (``inverse``, -1 for a negative key; ``counts`` per unique key, zeroed before)."""
+                  offsets: wp.array(dtype=wp.int32), shape_xyz: wp.vec3l, unique: wp.array(dtype=wp.int64),
+                  coords: wp.array2d(dtype=wp.int32), inverse: wp.array(dtype=wp.int64),
+                  counts: wp.array(dtype=wp.int32)):
+    """One launch over max(words, keys) threads: thread t emits word t's set bits into ``unique`` (ascending; and
+    ``coords`` on the grid shape_xyz unless it is empty) and ranks key t among them (``inverse``, -1 for a negative
+    key; ``counts`` per unique key, zeroed before)."""
     t = wp.tid()
     if t < words.shape[0]:
-        emit_set_bits(t, words, offsets, unique)
+        emit_set_bits(t, words, offsets, unique, shape_xyz, coords)
     if t < keys.shape[0]:
         key = keys[t]
         if key >= wp.int64(0):
@@ -154,15 +173,7 @@ def inverse_and_counts(slot_of: wp.array(dtype=wp.int64), rank_of_slot: wp.array
 def decode_keys(keys: wp.array(dtype=wp.int64), shape_xyz: wp.vec3l, coords: wp.array2d(dtype=wp.int32)):
     """int64 key -> (b, z, y, x) int32 for a grid of shape_xyz = (X, Y, Z)."""
     i = wp.tid()
-    key = keys[i]
-    x = key % shape_xyz[0]
-    rest = key / shape_xyz[0]
-    y = rest % shape_xyz[1]
-    rest = rest / shape_xyz[1]
-    coords[i, 3] = wp.int32(x)
-    coords[i, 2] = wp.int32(y)
-    coords[i, 1] = wp.int32(rest % shape_xyz[2])
-    coords[i, 0] = wp.int32(rest / shape_xyz[2])
+    write_coords(keys[i], shape_xyz, coords, i)
 
 
 @wp.func

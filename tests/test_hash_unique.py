@@ -38,3 +38,21 @@ def test_warp_tables_agree(device, dense, case):
     got = warp.unique_keys(keys, dense=dense)
     for g, w in zip(got, reference.unique_keys(keys.cpu())):
         assert torch.equal(g.cpu(), w)
+
+
+@pytest.mark.parametrize("dense, case", DENSE_CASES)
+def test_warp_unique_coords_decode_the_unique_keys(device, dense, case):
+    """``unique_coords`` (the dense table writes the coords as it emits the keys) gives the reference's inverse
+    and counts and its unique keys decoded on the grid."""
+    from unilion.kernels.hash_unique import warp
+    from unilion.kernels.keys import decode_keys
+
+    keys = list(cases())[case].to(device)
+    shape = (4, 9, 11)  # (Z, Y, X): the keys span many batch indices
+    want_unique, want_inverse, want_counts = reference.unique_keys(keys.cpu())
+    max_key = max(int(keys.max()), 0) if keys.numel() else 0
+    coords, inverse, counts = warp.unique_coords(keys, max_key, warp.wc.wp.vec3l(shape[2], shape[1], shape[0]),
+                                                 dense=dense)
+    assert coords.dtype == torch.int32 and coords.shape == (want_unique.shape[0], 4)
+    assert torch.equal(coords.cpu(), decode_keys(want_unique, shape))
+    assert torch.equal(inverse.cpu(), want_inverse) and torch.equal(counts.cpu(), want_counts)

@@ -25,7 +25,7 @@ import torch
 
 from unilion.kernels import warp_common as wc
 from unilion.kernels.camera_lift.reference import MIN_DEPTH, LiftGrid
-from unilion.kernels.hash_unique.warp import unique_keys
+from unilion.kernels.hash_unique.warp import unique_coords
 
 wp = wc.wp
 
@@ -309,10 +309,8 @@ def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Te
                     wc.karg(keys), wc.karg(bins), wc.karg(weights),
                     wc.karg(weights.view(torch.int32) if packed else bits.view(-1))], rows, grain=1024 // lanes)
 
-    unique, inverse, counts = unique_keys(keys, max_key=batch * z_size * y_size * x_size - 1)
-    m = unique.shape[0]
-    coords = torch.empty((m, 4), dtype=torch.int32, device=device)
-    wc.launch(wc.decode_keys, m, [wc.karg(unique), shape_xyz, wc.karg(coords)], rows)
+    coords, inverse, counts = unique_coords(keys, batch * z_size * y_size * x_size - 1, shape_xyz)
+    m = coords.shape[0]
     out = torch.empty((m, channels), dtype=rows.dtype, device=device)
     if channels and m:
         # gather, not scatter: each voxel row is written once, by one thread, so the CPU shards over voxels

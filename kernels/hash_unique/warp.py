@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from unilion.kernels import warp_common as wc
@@ -35,15 +37,38 @@ def unique_keys(keys: torch.Tensor, max_key: int | None = None, dense: bool | No
 
     ``max_key``: an upper bound of the keys (saves a device reduction); ``dense`` forces a table kind.
     """
-    n = keys.shape[0]
+    return _unique(keys, max_key, dense, None)[:3]
+
+
+def unique_coords(keys: torch.Tensor, max_key: int, shape_xyz: Any, dense: bool | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``unique_keys`` with the unique keys decoded on the grid shape_xyz (``wp.vec3l`` (X, Y, Z)): (coords int32
+    [M, 4] (b, z, y, x) ascending by key, inverse int64 [N], counts int32 [M]). The dense table writes the coords
+    as it emits the keys (no launch of its own)."""
+    _, inverse, counts, coords = _unique(keys, max_key, dense, shape_xyz)
+    return coords, inverse, counts
+
+
+def _unique(keys: torch.Tensor, max_key: int | None, dense: bool | None, shape_xyz: Any
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """(unique, inverse, counts, coords int32 [M, 4] on shape_xyz, or None without one)."""
+    n, device = keys.shape[0], keys.device
     if n == 0:
-        empty = torch.empty(0, dtype=torch.int64, device=keys.device)
-        return empty, empty.clone(), torch.empty(0, dtype=torch.int32, device=keys.device)
+        empty = torch.empty(0, dtype=torch.int64, device=device)
+        coords = None if shape_xyz is None else torch.empty((0, 4), dtype=torch.int32, device=device)
+        return empty, empty.clone(), torch.empty(0, dtype=torch.int32, device=device), coords
     if max_key is None:
         max_key = max(int(keys.max()), 0)
     if dense is None:
         dense = use_dense_table(n, max_key + 1)
-    return _unique_dense(keys, max_key) if dense else _unique_hashed(keys, max_key)
+    if dense:
+        return _unique_dense(keys, max_key, shape_xyz)
+    unique, inverse, counts = _unique_hashed(keys, max_key)
+    coords = None
+    if shape_xyz is not None:
+        coords = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=device)
+        wc.launch(wc.decode_keys, unique.shape[0], [wc.karg(unique), shape_xyz, wc.karg(coords)], keys)
+    return unique, inverse, counts, coords
 
 
 def bitmap_ranks(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -57,15 +82,18 @@ def bitmap_ranks(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.
     return words, offsets, total
 
 
-def _unique_dense(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _unique_dense(keys: torch.Tensor, max_key: int, shape_xyz: Any
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     words, offsets, m = bitmap_ranks(keys, max_key)
     unique = torch.empty(m, dtype=torch.int64, device=keys.device)
     inverse = torch.empty_like(keys)
     counts = torch.zeros(m, dtype=torch.int32, device=keys.device)
+    coords = torch.empty((m if shape_xyz is not None else 0, 4), dtype=torch.int32, device=keys.device)
     wc.launch(wc.emit_and_rank, max(words.shape[0], keys.shape[0]),
-              [wc.karg(keys), wc.karg(words, wc.wp.uint32), wc.karg(offsets), wc.karg(unique), wc.karg(inverse),
-               wc.karg(counts)], keys)
-    return unique, inverse, counts
+              [wc.karg(keys), wc.karg(words, wc.wp.uint32), wc.karg(offsets),
+               wc.wp.vec3l(1, 1, 1) if shape_xyz is None else shape_xyz, wc.karg(unique), wc.karg(coords),
+               wc.karg(inverse), wc.karg(counts)], keys)
+    return unique, inverse, counts, coords if shape_xyz is not None else None
 
 
 def _unique_hashed(keys: torch.Tensor, max_key: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from unilion.kernels import warp_common as wc
-from unilion.kernels.hash_unique.warp import unique_keys
+from unilion.kernels.hash_unique.warp import unique_coords
 from unilion.kernels.keys import merged_shape
 
 wp = wc.wp
@@ -21,7 +21,4 @@ def merge_coords(coords: torch.Tensor, spatial_shape: tuple[int, int, int], down
     keys = torch.empty(n, dtype=torch.int64, device=coords.device)
     wc.launch(wc.linear_keys, n, [wc.karg(coords), wp.vec3l(*downscale), shape, wc.karg(keys)], coords)
     batch_bound = int(coords[:, 0].max()) + 1 if n else 1
-    unique, inverse, counts = unique_keys(keys, max_key=batch_bound * z_size * y_size * x_size - 1)
-    out = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=coords.device)
-    wc.launch(wc.decode_keys, unique.shape[0], [wc.karg(unique), shape, wc.karg(out)], coords)
-    return out, inverse, counts
+    return unique_coords(keys, batch_bound * z_size * y_size * x_size - 1, shape)

@@ -7,7 +7,7 @@ from typing import Any
 import torch
 
 from unilion.kernels import warp_common as wc
-from unilion.kernels.hash_unique.warp import unique_keys
+from unilion.kernels.hash_unique.warp import unique_coords
 
 wp = wc.wp
 
@@ -55,8 +55,4 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, range_min: tuple[flo
     z_size, y_size, x_size = spatial_shape
     keys = point_keys(points, batch_idx, range_min, voxel_size, spatial_shape)
     batch_bound = int(batch_idx.max()) + 1 if batch_idx.shape[0] else 1
-    unique, point2voxel, counts = unique_keys(keys, max_key=batch_bound * z_size * y_size * x_size - 1)
-    coords = torch.empty((unique.shape[0], 4), dtype=torch.int32, device=points.device)
-    wc.launch(wc.decode_keys, unique.shape[0], [wc.karg(unique), wp.vec3l(x_size, y_size, z_size), wc.karg(coords)],
-              points)
-    return coords, point2voxel, counts
+    return unique_coords(keys, batch_bound * z_size * y_size * x_size - 1, wp.vec3l(x_size, y_size, z_size))
