@@ -334,14 +334,9 @@ def row_vectors(tensor: torch.Tensor, vector_bytes: int = 16) -> tuple[Any, int]
     down to 16 where C needs it) where C allows, else scalars, which is what makes them memory-bound rather than
     loop-bound on the single-threaded Warp CPU path.
     """
-    rows, channels = tensor.shape
-    width, narrowest = vector_bytes // tensor.element_size(), 16 // tensor.element_size()
-    while width > narrowest and channels % width:
-        width //= 2
-    if width > 1 and channels % width == 0:
-        scalar = wp.float64 if tensor.dtype == torch.float64 else wp.float32
-        return karg(tensor.view(rows, channels // width, width), wp.types.vector(length=width, dtype=scalar)), width
-    return karg(tensor), 1
+    if _vector_width(tensor, vector_bytes) * tensor.element_size() < 16:
+        return karg(tensor), 1
+    return vector_rows(tensor, vector_bytes)
 
 
 def scalar_name(dtype: torch.dtype) -> str:
@@ -349,12 +344,18 @@ def scalar_name(dtype: torch.dtype) -> str:
     return "float64" if dtype == torch.float64 else "float32"
 
 
-def vector_rows(tensor: torch.Tensor, vector_bytes: int) -> tuple[Any, int]:
-    """A contiguous float32 / float64 [R, C] tensor as a launch descriptor of [R, C / w] w-vectors, and w: the widest
-    power of two of at most ``vector_bytes`` bytes that divides C (1 at worst), for kernels compiled per width."""
-    rows, channels = tensor.shape
+def _vector_width(tensor: torch.Tensor, vector_bytes: int) -> int:
+    """The widest power of two of at most ``vector_bytes`` bytes of ``tensor``'s elements that divides its C."""
     width = vector_bytes // tensor.element_size()
-    while channels % width:
+    while tensor.shape[1] % width:
         width //= 2
+    return width
+
+
+def vector_rows(tensor: torch.Tensor, vector_bytes: int) -> tuple[Any, int]:
+    """A contiguous float32 / float64 [R, C] tensor as a launch descriptor of [R, C / w] w-vectors, and w
+    (``_vector_width``; 1 at worst), for kernels compiled per width."""
+    rows, channels = tensor.shape
+    width = _vector_width(tensor, vector_bytes)
     vector = wp.types.vector(length=width, dtype=getattr(wp, scalar_name(tensor.dtype)))
     return karg(tensor.view(rows, channels // width, width), vector), width

@@ -240,13 +240,15 @@ class BucketedPairs(NamedTuple):
     real rows, ``cache["real_rows"]`` holds them as slices); ``offsets`` int64
     [blocks]: each block's offset; ``buckets``: (first row, first block, blocks, rows per block) per bucket, host
     ints; ``real`` bool [R]: the rows that are pairs, not padding; ``out_rows`` int64 [R]: out_index with padding
-    at row 0, a gather index (the weight gradient zeroes or skips what padding rows gather)."""
+    at row 0, a gather index (the weight gradient zeroes or skips what padding rows gather); ``mirrored`` int64
+    [blocks]: K - 1 - each block's offset (the offset whose weight gradient the block's transposed pairs give)."""
 
     rulebook: Rulebook
     offsets: torch.Tensor
     buckets: tuple[tuple[int, int, int, int], ...]
     real: torch.Tensor
     out_rows: torch.Tensor
+    mirrored: torch.Tensor
 
 
 def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> BucketedPairs:
@@ -283,7 +285,8 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
     cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1],
              "real_rows": tuple(slice(b[0], b[0] + b[2]) for b in blocks)}
     padded = Rulebook(rulebook.neighbors, in_index, out_index, tuple(b[0] for b in blocks) + (padded_rows,), cache)
-    found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real, out_rows)
+    mirrored = rulebook.neighbors.shape[0] - 1 - meta[4]
+    found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real, out_rows, mirrored)
     return found
 
 
@@ -344,7 +347,7 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
         if pairs is not None:
             x_rows = features.new_empty((pairs.rulebook.starts[-1], features.shape[1]))
             gather(features, pairs.out_rows, x_rows)  # padding rows gather row 0 (any row)
-            grad_w.index_copy_(0, num_offsets - 1 - pairs.offsets, _block_weight_grads(x_rows, g_rows, pairs).to(acc))
+            grad_w.index_copy_(0, pairs.mirrored, _block_weight_grads(x_rows, g_rows, pairs).to(acc))
         grad_w = grad_w.to(weight.dtype)
     return grad_x, grad_w
 
