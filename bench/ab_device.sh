@@ -3,13 +3,15 @@
 # (and spconv / Taichi where their rows are wanted). On this machine first:
 #   rm -rf ab_base && mkdir ab_base && git archive BASE_COMMIT | tar -x -C ab_base   # git-ignored
 # then on the device, with carry [..., "ab_base"]: bash bench/ab_device.sh   (logs under $OUT: NAME_{old,new}.log)
+# AB_BASE names another git-ignored base directory (ab_*/) instead of ab_base.
 # AB_RUNS (space-separated: subm32 subm16 lift scan) picks the benchmarks; AB_ROUNDS (default 2) how often each pair
 # of old / new processes takes turns. "old" runs ab_base's package and bench scripts, "new" the working tree's.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-[ -d ab_base ] || { echo "ab_base/ missing: git archive the base commit into it first"; exit 1; }
+base=${AB_BASE:-ab_base}
+[ -d "$base" ] || { echo "$base/ missing: git archive the base commit into it first"; exit 1; }
 rm -rf /tmp/proj /tmp/proj_old
-for target in proj:. proj_old:./ab_base; do
+for target in proj:. proj_old:./$base; do
   PYTHONPATH=/tmp/site python3 -m pip install -q --no-deps --no-build-isolation --no-index \
     --target "/tmp/${target%%:*}" "${target#*:}" || exit 1
 done
@@ -19,7 +21,7 @@ run() {  # run NAME TIMEOUT ARGS...: the bench script ARGS[0] with the rest, old
   shift 3
   for _ in $(seq "${AB_ROUNDS:-2}"); do
     for side in old new; do
-      if [ "$side" = old ]; then path=/tmp/proj_old:/tmp/site; dir=ab_base/bench; else path=/tmp/proj:/tmp/site; dir=bench; fi
+      if [ "$side" = old ]; then path=/tmp/proj_old:/tmp/site; dir=$base/bench; else path=/tmp/proj:/tmp/site; dir=bench; fi
       echo "== $name $side" | tee -a "$OUT/${name}_$side.log"
       PYTHONPATH=$path timeout "$limit" python3 "$dir/$script" "$@" >> "$OUT/${name}_$side.log" 2>&1
       tail -n 12 "$OUT/${name}_$side.log"

@@ -157,7 +157,7 @@ def leaf(v: SparseVoxels | None) -> SparseVoxels | None:
 
 # ------------------------------------------------------------------------------------------------- bench
 def bench_one(model: UniLIONBackbone, frames: tuple[Batch, Batch], inputs: str, device: torch.device, repeat: int,
-              warmup: int, modules: bool) -> list[dict[str, Any]]:
+              warmup: int, modules: bool, total: bool = True) -> list[dict[str, Any]]:
     """Rows (module, fwd/fwd+bwd ms and peak bytes, counts) for one model / batch / backend."""
     first, batch = frames
     model.reset_memory()
@@ -191,7 +191,8 @@ def bench_one(model: UniLIONBackbone, frames: tuple[Batch, Batch], inputs: str, 
         steps["fusion"] = lambda: model.fuse(leaf(lidar), leaf(camera), leaf(temporal))
         steps["backbone3d"] = lambda: model.backbone3d.forward_merged(leaf(fused))
         steps["bev"] = lambda: model.bev_feature(leaf(voxels3d))
-    steps["total"] = lambda: model(batch, inputs)
+    if total:
+        steps["total"] = lambda: model(batch, inputs)
 
     rows = []
     for name, step in steps.items():
@@ -237,6 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sweeps", type=int, default=10, help="past LiDAR sweeps per frame (0-10)")
     parser.add_argument("--azimuth-steps", type=int, default=1084, help="LiDAR firings per revolution")
     parser.add_argument("--no-modules", action="store_true", help="time only the whole backbone")
+    parser.add_argument("--no-total", action="store_true", help="time only the modules, not the whole backbone")
     parser.add_argument("--checkpoint", action=argparse.BooleanOptionalAction, default=None,
                         help="activation checkpointing per 3D-backbone block on / off (UniLIONBackbone.checkpoint_blocks;"
                              " default: as the config's backbone3d.checkpoint_blocks)")
@@ -245,6 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
     parser.add_argument("--markdown", type=Path, default=None, help="write the table here")
     args = parser.parse_args(argv)
+    if args.no_modules and args.no_total:
+        parser.error("--no-modules and --no-total leave nothing to time")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -265,7 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             frames = (frames[0].to(device), frames[1].to(device))
             for backend in args.backend:
                 with use_backend(backend):
-                    found = bench_one(model, frames, inputs, device, repeat, args.warmup, not args.no_modules)
+                    found = bench_one(model, frames, inputs, device, repeat, args.warmup, not args.no_modules,
+                                      not args.no_total)
                 for row in found:
                     row.update(config=model.config.name, inputs=inputs, batch=batch_size, backend=backend, device=card,
                                repeat=repeat, checkpoint=model.checkpoint_blocks)

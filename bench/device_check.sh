@@ -5,7 +5,8 @@
 # STEPS (space-separated: tests ops scan mixer subm lift profile launch backbone backbone_ckpt backbone_ref) picks a subset
 # (backbone: block checkpointing as each config sets it, paper_lct on, BACKBONE_ARGS=--no-checkpoint for none;
 # backbone_ckpt: batch 2 with block checkpointing, for the 40 GB target; BACKBONE_CONFIGS / BACKBONE_BATCHES /
-# BACKBONE_TAG / BACKBONE_REF_REPEAT narrow the backbone steps and name their files); SCAN_BACKENDS the scan's backends
+# BACKBONE_TAG / BACKBONE_REF_REPEAT / BACKBONE_REF_WARMUP narrow the backbone steps and name their files;
+# BACKBONE_REF_ROWS=--no-total times the reference per module instead of whole); SCAN_BACKENDS the scan's backends
 # (warp taichi reference); SCAN_PLANS the Warp schedules the scan step also times (CHUNKxSUB[f] or seq);
 # SCAN_LAYOUTS (contiguous time-major) the layouts of u, delta, z it times; SCAN_ARGS more bench arguments
 # (e.g. --kernel-times); TESTS_PATHS / TESTS_K the test files and -k expression of the tests step (tests, cuda);
@@ -48,8 +49,8 @@ for name in $steps; do  # in the order given
       --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch 2 --backend warp --checkpoint --no-modules --repeat 3 \
       --json "$OUT/backbone_ckpt.json" --markdown "$OUT/backbone_ckpt.md" ;;
     backbone_ref) step backbone_ref "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
-      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch ${BACKBONE_BATCHES:-1 2} --backend reference --no-modules \
-      --repeat ${BACKBONE_REF_REPEAT:-2} ${BACKBONE_ARGS:-} --json "$OUT/backbone_ref.json" --markdown "$OUT/backbone_ref.md" ;;
+      --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch ${BACKBONE_BATCHES:-1 2} --backend reference ${BACKBONE_REF_ROWS:---no-modules} \
+      --repeat ${BACKBONE_REF_REPEAT:-2} --warmup ${BACKBONE_REF_WARMUP:-1} ${BACKBONE_ARGS:-} --json "$OUT/backbone_ref${BACKBONE_TAG:-}.json" --markdown "$OUT/backbone_ref${BACKBONE_TAG:-}.md" ;;
     *) echo "unknown step $name" ;;
   esac
 done
