@@ -33,6 +33,14 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
     generic = [wc.arr(src), wc.arr(index), 1, wc.arr(out)]
     warp_device = warp_runtime.device_of(src)
     counts = torch.randint(0, 32, (10_000,), dtype=torch.int32, device=device)
+    overload = warp_runtime.concrete(gather_rows, [wc.karg(src), wc.karg(index), 1, wc.karg(out)])
+    recorded = wp.launch(overload, dim=(8, 1), inputs=[wc.karg(src), wc.karg(index), 1, wc.karg(out)],
+                         device=warp_device, record_cmd=True)
+
+    def replay_with_new_arrays() -> None:  # what a cached launch of changing tensors would cost
+        recorded.set_param_at_index_from_ctype(0, wc.karg(src))
+        recorded.set_param_at_index_from_ctype(3, wc.karg(out))
+        recorded.launch(warp_runtime.stream_of(src))
 
     def torch_exclusive_scan() -> None:
         inclusive = torch.cumsum(counts, 0, dtype=torch.int32)
@@ -50,6 +58,9 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
             stream=warp_runtime.stream_of(src)),
         "warp generic kernel, prebuilt wp.arrays, Warp's overload lookup": lambda: wp.launch(
             gather_rows, dim=(8, 1), inputs=generic, device=warp_device, stream=warp_runtime.stream_of(src)),
+        "warp recorded launch (record_cmd=True), replayed as is": lambda: recorded.launch(
+            warp_runtime.stream_of(src)),
+        "warp recorded launch, two array arguments re-set from descriptors": replay_with_new_arrays,
         "exclusive scan of 10,000 int32, Warp's array_scan (warp_common.exclusive_scan, no total)": lambda:
             wc.exclusive_scan(counts, total=False),
         "exclusive scan of 10,000 int32, torch.cumsum and a subtraction": torch_exclusive_scan,
