@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
+import math
 import os
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -156,11 +159,82 @@ def _check_descriptors(kernel: Any, inputs: list[Any]) -> None:
     _checked.add(key)
 
 
+# Launches replay a recorded ``wp.Launch`` per (kernel, device, block size) and thread: Warp's ``launch`` packs every
+# argument and rebuilds the launch bounds on each call (about 60 % of a launch's host time on the CPU); a replay
+# re-sets the array descriptors, the scalars that changed and the dimensions. Off: every call goes through
+# ``wp.launch`` (for A/B timings; both paths run the same kernels with the same arguments).
+REPLAY_LAUNCHES = os.environ.get("UNILION_REPLAY_LAUNCHES", "1") != "0"
+_replays = threading.local()  # a recorded launch is mutable state: one per thread (the CPU launches from a pool)
+
+
+class _Replay:
+    """A recorded launch and what was last set on it: the dimensions and the scalar arguments (None at array
+    positions). Array arguments are reset to an empty descriptor after each launch, so no tensor is kept alive."""
+
+    __slots__ = ("command", "dim", "scalars")
+
+    def __init__(self, command: Any, dim: Any, scalars: list[Any]):
+        self.command, self.dim, self.scalars = command, dim, scalars
+
+
+@functools.cache
+def _null_descriptor() -> Any:
+    return _descriptor_type()(0, 0, 1, (0,), [0])
+
+
+def _is_array(arg: Any) -> bool:
+    """A ``kernel_array`` descriptor (a ctypes struct) or a ``wp.array``."""
+    return isinstance(arg, (ctypes.Structure, warp().array))
+
+
+def _total(dim: Any) -> int:
+    return dim if isinstance(dim, int) else math.prod(dim)
+
+
+def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int) -> Any:
+    """This thread's recorded launch of ``kernel`` on ``like``'s device, set to ``dim`` and ``inputs``."""
+    replays = getattr(_replays, "table", None)
+    if replays is None:
+        replays = _replays.table = {}
+    key = (kernel, like.device, block_dim)
+    replay = replays.get(key)
+    if replay is None:  # record: Warp packs and checks every argument once
+        command = warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), block_dim=block_dim,
+                                record_cmd=True)
+        replays[key] = _Replay(command, dim, [None if _is_array(a) else a for a in inputs])
+        return command
+    command = replay.command
+    if dim != replay.dim:
+        command.set_dim(dim)
+        replay.dim = dim
+    scalars = replay.scalars
+    for i, arg in enumerate(inputs):
+        if isinstance(arg, ctypes.Structure):
+            command.set_param_at_index_from_ctype(i, arg)
+        elif _is_array(arg) or scalars[i] is None:
+            command.set_param_at_index(i, arg)  # Warp packs and checks it
+        elif not (type(arg) is type(scalars[i]) and arg == scalars[i]):
+            command.set_param_at_index(i, arg)
+            scalars[i] = arg
+    return command
+
+
 def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int | None = None) -> None:
     """Launch ``kernel`` on ``like``'s device and, on CUDA, on PyTorch's current stream (``block_dim``: threads
-    per block on CUDA, Warp's default when None)."""
-    warp().launch(concrete(kernel, inputs), dim=dim, inputs=inputs, device=device_of(like), stream=stream_of(like),
-                  block_dim=block_dim or 256)
+    per block on CUDA, Warp's default when None). An empty launch does nothing."""
+    kernel = concrete(kernel, inputs)
+    stream, block_dim = stream_of(like), block_dim or 256
+    if not REPLAY_LAUNCHES or len(inputs) != len(kernel.adj.args) or _total(dim) == 0:
+        warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream, block_dim=block_dim)
+        return
+    command = _replay(kernel, dim, inputs, like, block_dim)
+    try:
+        command.launch(stream)
+    finally:
+        null = _null_descriptor()
+        for i, arg in enumerate(inputs):
+            if _is_array(arg):
+                command.set_param_at_index_from_ctype(i, null)
 
 
 @contextlib.contextmanager

@@ -104,3 +104,73 @@ def test_descriptor_of_the_wrong_type_is_rejected_before_launch():
     assert bool((coords == -1).all())
     wc.launch(wc.decode_keys, 6, [wc.karg(keys), shape_xyz, wc.karg(coords)], keys)
     assert bool((coords[:, 3] == torch.arange(6)).all())
+
+
+@pytest.fixture
+def replay_off(monkeypatch):
+    monkeypatch.setattr(warp_runtime, "REPLAY_LAUNCHES", False)
+
+
+def _gather(src: torch.Tensor, index: torch.Tensor, lanes: int, as_arrays: bool = False) -> torch.Tensor:
+    from unilion.kernels.subm_conv.warp import gather_rows
+
+    out = torch.full((index.shape[0], src.shape[1]), -1.0, dtype=src.dtype, device=src.device)
+    wrap = wc.arr if as_arrays else wc.karg
+    wc.launch(gather_rows, (index.shape[0], lanes), [wrap(src), wrap(index), lanes, wrap(out)], src)
+    return out
+
+
+def test_replayed_launches_follow_every_argument(device):
+    """A kernel launched again and again (its recorded launch replayed) sees each call's arrays, scalars and
+    dimensions: new tensors, a scalar that changes and changes back, fewer and more rows, ``wp.array`` views."""
+    assert warp_runtime.REPLAY_LAUNCHES
+    gen = torch.Generator().manual_seed(1)
+    for rows, lanes, as_arrays in [(5, 1, False), (5, 3, False), (17, 3, False), (2, 1, True), (40, 2, False),
+                                   (1, 1, True), (9, 4, False)]:
+        src = torch.randn(11, 6, generator=gen).to(device)
+        index = torch.randint(0, 11, (rows,), generator=gen).to(device)
+        assert torch.equal(_gather(src, index, lanes, as_arrays), src[index])
+    shape_a, shape_b = wc.wp.vec3l(7, 5, 3), wc.wp.vec3l(3, 5, 7)
+    keys = torch.arange(2 * 7 * 5 * 3, device=device)
+    for shape_xyz in (shape_a, shape_b, shape_a):
+        coords = torch.empty(keys.shape[0], 4, dtype=torch.int32, device=device)
+        wc.launch(wc.decode_keys, keys.shape[0], [wc.karg(keys), shape_xyz, wc.karg(coords)], keys)
+        b, z, y, x = coords.long().unbind(1)
+        sx, sy, sz = (int(v) for v in shape_xyz)
+        assert torch.equal(((b * sz + z) * sy + y) * sx + x, keys)
+
+
+def test_replayed_and_direct_launches_agree(device, replay_off):
+    src = torch.randn(9, 8, device=device)
+    index = torch.tensor([8, 0, 4, 4], device=device)
+    direct = _gather(src, index, 2)
+    warp_runtime.REPLAY_LAUNCHES = True  # monkeypatch restores it
+    assert torch.equal(_gather(src, index, 2), direct)
+
+
+def test_replayed_launch_keeps_no_tensor_alive(device):
+    """After a replayed launch, its recorded command holds no descriptor of the call's tensors."""
+    src = torch.randn(7, 4, device=device)
+    index = torch.tensor([1, 2], device=device)
+    _gather(src, index, 1)  # recorded
+    temporary = src.clone()
+    held = weakref.ref(temporary)
+    out = _gather(temporary, index, 1)
+    assert torch.equal(out, src[index])
+    del temporary
+    gc.collect()
+    assert held() is None
+
+
+def test_replayed_launches_from_threads(device):
+    """Concurrent launches of one kernel from several threads (as the CPU backends make them) each get their own
+    recorded launch: no thread sees another's arguments."""
+    import concurrent.futures
+
+    gen = torch.Generator().manual_seed(2)
+    cases = [(torch.randn(50, 16, generator=gen).to(device), torch.randint(0, 50, (300,), generator=gen).to(device))
+             for _ in range(16)]
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(lambda case: _gather(case[0], case[1], 2), cases))
+    for (src, index), out in zip(cases, results):
+        assert torch.equal(out, src[index])
