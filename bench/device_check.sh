@@ -2,7 +2,7 @@
 # On the GPU machine (see ../shared/device/README.md), after Warp and Taichi are in /tmp/site:
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
-# STEPS (space-separated: tests ops scan mixer subm lift profile launch backbone backbone_ckpt backbone_ref) picks a subset
+# STEPS (space-separated: tests ops scan mixer subm lift profile launch host backbone backbone_ckpt backbone_ref) picks a subset
 # (backbone: block checkpointing as each config sets it, paper_lct on, BACKBONE_ARGS=--no-checkpoint for none;
 # backbone_ckpt: batch 2 with block checkpointing, for the 40 GB target; BACKBONE_CONFIGS / BACKBONE_BATCHES /
 # BACKBONE_TAG / BACKBONE_REF_REPEAT / BACKBONE_REF_WARMUP narrow the backbone steps and name their files;
@@ -42,6 +42,7 @@ for name in $steps; do  # in the order given
     lift) step lift 120 python3 bench/bench_camera_lift.py --device cuda ${LIFT_ARGS:-} ;;
     profile) step profile 300 python3 bench/profile_cuda.py ${PROFILE_ARGS:-} ;;
     launch) step launch 60 python3 bench/launch_overhead.py --device cuda ;;
+    host) step host 120 python3 bench/host_ab.py --device cuda ;;
     backbone) step backbone "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
       --config ${BACKBONE_CONFIGS:-paper_lc paper_lct} --batch ${BACKBONE_BATCHES:-1 2} --backend warp ${BACKBONE_ARGS:-} \
       --json "$OUT/backbone_warp${BACKBONE_TAG:-}.json" --markdown "$OUT/backbone_warp${BACKBONE_TAG:-}.md" ;;

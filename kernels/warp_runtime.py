@@ -187,6 +187,16 @@ def _is_array(arg: Any) -> bool:
     return isinstance(arg, (ctypes.Structure, warp().array))
 
 
+def _scalar_key(arg: Any) -> Any:
+    """What tells a scalar argument's value apart cheaply: the number itself, a Warp vector's (type, bytes) (Warp's
+    own ``==`` on vectors costs about 20 us), else a fresh object (never equal: always re-packed)."""
+    if isinstance(arg, (int, float)):
+        return (type(arg), arg)
+    if isinstance(arg, ctypes.Array):
+        return (type(arg), bytes(arg))
+    return object()
+
+
 def _total(dim: Any) -> int:
     return dim if isinstance(dim, int) else math.prod(dim)
 
@@ -201,7 +211,7 @@ def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_
     if replay is None:  # record: Warp packs and checks every argument once
         command = warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), block_dim=block_dim,
                                 record_cmd=True)
-        replays[key] = _Replay(command, dim, [None if _is_array(a) else a for a in inputs])
+        replays[key] = _Replay(command, dim, [None if _is_array(a) else _scalar_key(a) for a in inputs])
         return command
     command = replay.command
     if dim != replay.dim:
@@ -213,9 +223,11 @@ def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_
             command.set_param_at_index_from_ctype(i, arg)
         elif _is_array(arg) or scalars[i] is None:
             command.set_param_at_index(i, arg)  # Warp packs and checks it
-        elif not (type(arg) is type(scalars[i]) and arg == scalars[i]):
-            command.set_param_at_index(i, arg)
-            scalars[i] = arg
+        else:
+            value = _scalar_key(arg)
+            if value != scalars[i]:
+                command.set_param_at_index(i, arg)
+                scalars[i] = value
     return command
 
 
