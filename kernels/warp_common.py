@@ -270,11 +270,23 @@ def group_rows(index: wp.array(dtype=wp.int64), starts: wp.array(dtype=wp.int32)
         order[starts[s] + wp.atomic_add(filled, s, 1)] = row
 
 
+WARP_SCAN_MIN_CPU = 1 << 19  # CPU: Warp's scan from here on (1.3e6 int32: 1.1 ms against torch's 4.1 ms); below it,
+#                              torch's cumsum (1e4: 14 us against 50 us, Warp's wrapper costing more than the scan)
+
+
 def exclusive_scan(values: torch.Tensor, total: bool = True) -> tuple[torch.Tensor, int | None]:
-    """Exclusive prefix sum of int32 ``values`` (Warp's scan) and the total (a host sync; None when not asked)."""
+    """Exclusive prefix sum of int32 ``values`` [n] and the total (a host sync; None when not asked).
+
+    On CUDA, and on the CPU below ``WARP_SCAN_MIN_CPU`` values, torch's cumsum (two ops); Warp's ``array_scan``
+    for long CPU arrays. Its wrapper's host time (about 0.4 ms a call on the GPU machine in the eighth session's
+    lift profile) made it the largest host cost of the dense unique there."""
+    n = values.shape[0]
+    if n == 0:
+        return torch.empty_like(values), 0 if total else None
+    if values.device.type == "cuda" or n < WARP_SCAN_MIN_CPU:
+        inclusive = torch.cumsum(values, 0, dtype=torch.int32)
+        return inclusive - values, int(inclusive[-1].item()) if total else None
     out = torch.empty_like(values)
-    if values.shape[0] == 0:
-        return out, 0
     with warp_runtime.on_stream(values):
         wp.utils.array_scan(arr(values), arr(out), inclusive=False)
     return out, int((out[-1] + values[-1]).item()) if total else None
