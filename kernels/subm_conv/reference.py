@@ -209,9 +209,9 @@ def transposed_weight(weight: torch.Tensor) -> torch.Tensor:
     return weight.flip(0).transpose(1, 2).contiguous()
 
 
-def _centre(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
-    """out = features @ weight[centre] (+ bias), out in the accumulation dtype."""
-    centre = weight[weight.shape[0] // 2]
+def _centre(features: torch.Tensor, centre: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
+    """out = features @ centre (+ bias): the centre offset's weight [C_in, C_out] (a view serves), out in the
+    accumulation dtype."""
     if out.dtype == features.dtype:
         if bias is None:
             torch.mm(features, centre, out=out)
@@ -290,15 +290,15 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
     return found
 
 
-def _bucket_products(gathered: torch.Tensor, weight: torch.Tensor, pairs: BucketedPairs) -> torch.Tensor:
-    """product [R, C_out] in the padded layout: each row times its block's offset's weight, one batched GEMM per
-    bucket (padding rows get whatever their gathered rows give; the sums leave them out)."""
-    c_in, c_out = weight.shape[1:]
-    w = weight.index_select(0, pairs.offsets)  # [blocks, C_in, C_out] in block order
+def _bucket_products(gathered: torch.Tensor, block_weights: torch.Tensor, pairs: BucketedPairs) -> torch.Tensor:
+    """product [R, C_out] in the padded layout: each row times its block's weight (block_weights [blocks, C_in,
+    C_out], in block order; a transposed view serves), one batched GEMM per bucket (padding rows get whatever their
+    gathered rows give; the sums leave them out)."""
+    c_in, c_out = block_weights.shape[1:]
     product = gathered.new_empty((gathered.shape[0], c_out))
     for first, block, blocks, rows in pairs.buckets:
         span = slice(first, first + blocks * rows)
-        torch.bmm(gathered[span].view(blocks, rows, c_in), w[block:block + blocks],
+        torch.bmm(gathered[span].view(blocks, rows, c_in), block_weights[block:block + blocks],
                   out=product[span].view(blocks, rows, c_out))
     return product
 
@@ -312,11 +312,11 @@ def gathered_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.T
     pairs = bucketed_pairs(rulebook) if rulebook.starts[-1] else None
     out = torch.empty((features.shape[0], weight.shape[2]), dtype=accumulation_dtype(features.dtype),
                       device=features.device)
-    _centre(features, weight, bias, out)
+    _centre(features, weight[weight.shape[0] // 2], bias, out)
     if pairs is not None:
         gathered = features.new_empty((pairs.rulebook.starts[-1], features.shape[1]))
         gather(features, pairs.rulebook.in_index, gathered)
-        sum_pairs(out, _bucket_products(gathered, weight, pairs), pairs.rulebook)
+        sum_pairs(out, _bucket_products(gathered, weight.index_select(0, pairs.offsets), pairs), pairs.rulebook)
     return out.to(features.dtype)
 
 
@@ -327,8 +327,7 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
     also serves the weight gradient: pair (in p, out q) of offset o is the pair (in q, out p) of offset
     K - 1 - o, whose weight gradient sums x[q]^T grad_out[p]."""
     acc = accumulation_dtype(features.dtype)
-    num_offsets = weight.shape[0]
-    transposed = transposed_weight(weight)
+    centre = weight.shape[0] // 2
     pairs = bucketed_pairs(rulebook) if rulebook.starts[-1] else None
     g_rows = None
     if pairs is not None:
@@ -337,13 +336,17 @@ def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
     grad_x = grad_w = None
     if need_features:
         grad_x = torch.empty(features.shape, dtype=acc, device=features.device)
-        _centre(grad_out, transposed, None, grad_x)
-        if pairs is not None:
-            sum_pairs(grad_x, _bucket_products(g_rows, transposed, pairs), pairs.rulebook)
+        _centre(grad_out, weight[centre].T, None, grad_x)
+        if pairs is not None:  # block b of the transposed problem: weight[K - 1 - offset].T, a view into weight
+            block_weights = weight.index_select(0, pairs.mirrored).transpose(1, 2)
+            sum_pairs(grad_x, _bucket_products(g_rows, block_weights, pairs), pairs.rulebook)
         grad_x = grad_x.to(features.dtype)
     if need_weight:
         grad_w = torch.zeros(weight.shape, dtype=acc, device=weight.device)
-        grad_w[num_offsets // 2] = (features.T @ grad_out).to(acc)
+        if acc == features.dtype:
+            torch.mm(features.T, grad_out, out=grad_w[centre])
+        else:
+            grad_w[centre] = features.T @ grad_out
         if pairs is not None:
             x_rows = features.new_empty((pairs.rulebook.starts[-1], features.shape[1]))
             gather(features, pairs.out_rows, x_rows)  # padding rows gather row 0 (any row)
@@ -490,7 +493,7 @@ def tiled_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
         for tile in plan.tiles:
             a, b, m = tile.start, tile.end, tile.in_index.shape[0]
-            _centre(features[a:b], weight, bias, out[a:b])
+            _centre(features[a:b], weight[weight.shape[0] // 2], bias, out[a:b])
             if m == 0:
                 continue
             torch.index_select(features, 0, tile.in_index, out=gathered[:m])
