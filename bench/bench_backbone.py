@@ -170,16 +170,15 @@ def bench_one(model: UniLIONBackbone, frames: tuple[Batch, Batch], inputs: str, 
         if model.temporal is not None:
             model.temporal.slots = list(slots)
 
-    with torch.no_grad():
-        restore()
-        out = model(batch, inputs)
+    with torch.no_grad():  # each module's input (the module path of ``forward``, which only reads the memory)
         restore()
         lidar = model.encode_lidar(batch)
         camera = model.encode_camera(batch).voxels if "C" in inputs else None
         temporal = model.fetch_temporal(batch).voxels if "T" in inputs else None
-        fused = model.fuse(lidar, camera, temporal).voxels
+        merged = model.fuse(lidar, camera, temporal)
+        fused = merged.voxels
         voxels3d = model.backbone3d.forward_merged(fused)
-    counts = {**out.counts, "points": int(batch.points.shape[0]), "out_voxels": voxels3d.num_voxels}
+    counts = {**merged.counts, "points": int(batch.points.shape[0]), "out_voxels": voxels3d.num_voxels}
 
     steps: dict[str, Callable[[], Any]] = {}
     if modules:
