@@ -144,6 +144,42 @@ def test_bucketed_layout_variants(max_padding, monkeypatch):
         torch.testing.assert_close(got, want)
 
 
+@pytest.mark.parametrize("case", ["random", "dense", "one_pair", "kernel_1x1x3", "dilated"])
+@pytest.mark.parametrize("max_padding", [None, -1.0, 0.0])
+def test_warp_layout_builders_match_torch(device, case, max_padding):
+    """The Warp builders of the gathered driver's layout (padded rows in one launch, the output CSR in two) give
+    exactly the torch builders' arrays: the same rows, so the same summation order."""
+    from unilion.kernels.subm_conv import warp as warp_backend
+
+    kernel_size, dilation, shape = (3, 3, 3), (1, 1, 1), SHAPE
+    if case == "random":
+        coords = random_coords(500, 2, SHAPE, seed=21, device=device)
+    elif case == "dense":  # every site of a small grid, two samples
+        z, y, x = torch.meshgrid(*(torch.arange(n) for n in (3, 4, 5)), indexing="ij")
+        one = torch.stack((torch.zeros_like(z), z, y, x), -1).reshape(-1, 4)
+        coords = torch.cat((one, one + torch.tensor((1, 0, 0, 0)))).int().to(device)
+        shape = (3, 4, 5)
+    elif case == "one_pair":
+        coords = torch.tensor([[0, 2, 2, 2], [0, 2, 2, 3]], dtype=torch.int32, device=device)
+    elif case == "kernel_1x1x3":
+        coords, kernel_size = random_coords(300, 1, SHAPE, seed=22, device=device), (1, 1, 3)
+    else:
+        coords, dilation = random_coords(400, 2, SHAPE, seed=23, device=device), (2, 1, 2)
+    rulebook = sc.build_kernel_map(coords, shape, kernel_size, dilation, backend="warp").rulebook
+    pairs = reference.bucketed_pairs(rulebook, max_padding)
+    source, meta = pairs.rulebook.cache["pair_source"]
+    assert source is rulebook
+    padded_rows = pairs.rulebook.starts[-1]
+    for got, want in zip(warp_backend.warp_pad_rows(rulebook, meta, padded_rows),
+                         reference.torch_pad_rows(rulebook, meta, padded_rows)):
+        assert got.dtype == want.dtype and torch.equal(got, want)
+    for got, want in zip(warp_backend.warp_output_pairs(pairs.rulebook), reference.torch_output_pairs(pairs.rulebook)):
+        assert got.dtype == want.dtype and torch.equal(got, want)
+    # without a bucketed source, the Warp builder is the torch one
+    for got, want in zip(warp_backend.warp_output_pairs(rulebook), reference.torch_output_pairs(rulebook)):
+        assert torch.equal(got, want)
+
+
 @pytest.mark.parametrize("channels", [(6, 3), (16, 8)], ids=str)  # (16, 8): rows of whole 16-byte vectors
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 def test_drivers_with_every_row_kernel(dtype, channels):

@@ -175,27 +175,37 @@ def torch_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: Rulebook
             out.index_add_(0, rulebook.out_index[a:b], product[a:b].to(out.dtype))
 
 
-def output_pairs(rulebook: Rulebook) -> tuple[torch.Tensor, torch.Tensor]:
+# build(rulebook) -> (row_start int32 [N + 1], rows int32 [P]): ``output_pairs``' CSR
+CsrBuild = Callable[["Rulebook"], tuple[torch.Tensor, torch.Tensor]]
+
+
+def torch_output_pairs(rulebook: Rulebook) -> tuple[torch.Tensor, torch.Tensor]:
+    """``output_pairs``' CSR by a stable sort of the pair list by output."""
+    num_pairs, n = rulebook.starts[-1], rulebook.neighbors.shape[1]
+    out_index = rulebook.out_index
+    valid = out_index >= 0
+    # the pair list is offset-major (a padded one block-major), so a stable sort by output keeps each output's pairs
+    # in that order; padding sorts last and is cut off (its count is known on the host)
+    rows = torch.argsort(torch.where(valid, out_index, n), stable=True).to(torch.int32)
+    rows = rows[:rulebook.cache.get("valid_pairs", num_pairs)]
+    counts = torch.zeros(n, dtype=torch.int64, device=out_index.device)
+    counts.index_add_(0, out_index.clamp(min=0), valid.long())  # (bincount would sync on CUDA for its size)
+    row_start = torch.zeros(n + 1, dtype=torch.int32, device=out_index.device)
+    torch.cumsum(counts, 0, out=row_start[1:])
+    return row_start, rows
+
+
+def output_pairs(rulebook: Rulebook, build: CsrBuild | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Each output's rows in the rulebook's pair list, as CSR: (row_start int32 [N + 1], rows int32 [P]), output
-    n's pairs being rows[row_start[n]:row_start[n + 1]] in offset order (the centre has none); cached in
-    ``rulebook.cache``. A row kernel then visits the ~P / N pairs of an output, not all K offsets. Rows whose
-    out_index is -1 (a padded layout's padding) belong to no output."""
+    n's pairs being rows[row_start[n]:row_start[n + 1]] in pair-list order (offset order; a padded layout's block
+    order; the centre has none); built once by ``build`` (default ``torch_output_pairs``; every builder gives the
+    same arrays) and cached in ``rulebook.cache``. A row kernel then visits the ~P / N pairs of an output, not all
+    K offsets. Rows whose out_index is -1 (a padded layout's padding) belong to no output."""
     csr = rulebook.cache.get("output_pairs")
     if csr is None:
-        num_pairs, n = rulebook.starts[-1], rulebook.neighbors.shape[1]
-        if num_pairs >= 2**31:
-            raise ValueError(f"kernel_map: {num_pairs} pairs overflow int32 pair rows")
-        out_index = rulebook.out_index
-        valid = out_index >= 0
-        # the pair list is offset-major, so a stable sort by output keeps each output's pairs in offset order;
-        # padding sorts last and is cut off (its count is known on the host)
-        rows = torch.argsort(torch.where(valid, out_index, n), stable=True).to(torch.int32)
-        rows = rows[:rulebook.cache.get("valid_pairs", num_pairs)]
-        counts = torch.zeros(n, dtype=torch.int64, device=out_index.device)
-        counts.index_add_(0, out_index.clamp(min=0), valid.long())  # (bincount would sync on CUDA for its size)
-        row_start = torch.zeros(n + 1, dtype=torch.int32, device=out_index.device)
-        torch.cumsum(counts, 0, out=row_start[1:])
-        csr = rulebook.cache["output_pairs"] = (row_start, rows)
+        if rulebook.starts[-1] >= 2**31:
+            raise ValueError(f"kernel_map: {rulebook.starts[-1]} pairs overflow int32 pair rows")
+        csr = rulebook.cache["output_pairs"] = (build or torch_output_pairs)(rulebook)
     return csr
 
 
@@ -251,9 +261,30 @@ class BucketedPairs(NamedTuple):
     mirrored: torch.Tensor
 
 
-def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> BucketedPairs:
-    """``BucketedPairs`` of a rulebook for ``max_padding`` (default ``BUCKET_PADDING``), built once (a few launches
-    and one small host-to-device copy, whatever the offset count) and cached in ``rulebook.cache``."""
+# pad_rows(rulebook, meta int64 [5, blocks] (``bucketed_pairs``' block table, on the device), padded rows R) ->
+# (in_index, out_index, out_rows int64 [R], real bool [R]) of the padded layout
+PadRows = Callable[["Rulebook", torch.Tensor, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def torch_pad_rows(rulebook: Rulebook, meta: torch.Tensor, padded_rows: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``PadRows`` in torch ops: each padded row's block by ``repeat_interleave``, then gathers and selects."""
+    device = meta.device
+    block = torch.repeat_interleave(torch.arange(meta.shape[1], device=device), meta[3], output_size=padded_rows)
+    local = torch.arange(padded_rows, device=device) - meta[0][block]
+    real = local < meta[2][block]
+    at = torch.where(real, meta[1][block] + local, 0)
+    outputs = rulebook.out_index[at]
+    return (torch.where(real, rulebook.in_index[at], 0), torch.where(real, outputs, -1), torch.where(real, outputs, 0),
+            real)
+
+
+def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None, pad_rows: PadRows | None = None
+                   ) -> BucketedPairs:
+    """``BucketedPairs`` of a rulebook with pairs for ``max_padding`` (default ``BUCKET_PADDING``), built once
+    (the blocks planned on the host, one small host-to-device copy, the padded rows by ``pad_rows``: default
+    ``torch_pad_rows``; every builder gives the same arrays) and cached in ``rulebook.cache``. The padded
+    rulebook's cache keeps the block table and the source rulebook (``"pair_source"``) for CSR builders."""
     max_padding = BUCKET_PADDING if max_padding is None else float(max_padding)
     key = ("bucketed_pairs", max_padding)
     found = rulebook.cache.get(key)
@@ -261,6 +292,8 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
         return found
     s, device = rulebook.starts, rulebook.in_index.device
     counts = {o: s[o + 1] - s[o] for o in range(len(s) - 1) if s[o + 1] > s[o]}
+    if not counts:
+        raise ValueError("kernel_map: the bucketed layout needs at least one pair")
     order = sorted(counts, key=lambda o: (-counts[o], o))
     buckets, blocks = [], []  # blocks: (padded first row, real first row, pairs, rows, offset)
     padded_rows, i = 0, 0
@@ -273,17 +306,10 @@ def bucketed_pairs(rulebook: Rulebook, max_padding: float | None = None) -> Buck
             blocks.append((padded_rows, s[o], counts[o], rows, o))
             padded_rows += rows
         i += len(members)
-    meta = torch.tensor(blocks, dtype=torch.int64).reshape(-1, 5).T.contiguous().to(device)
-    block = torch.repeat_interleave(torch.arange(len(blocks), device=device), meta[3], output_size=padded_rows)
-    local = torch.arange(padded_rows, device=device) - meta[0][block]
-    real = local < meta[2][block]
-    at = torch.where(real, meta[1][block] + local, 0)
-    outputs = rulebook.out_index[at] if padded_rows else at
-    in_index = torch.where(real, rulebook.in_index[at], 0) if padded_rows else at
-    out_index = torch.where(real, outputs, -1) if padded_rows else at
-    out_rows = torch.where(real, outputs, 0) if padded_rows else at
+    meta = torch.tensor(blocks, dtype=torch.int64).T.contiguous().to(device)
+    in_index, out_index, out_rows, real = (pad_rows or torch_pad_rows)(rulebook, meta, padded_rows)
     cache = {"valid_ends": tuple(b[0] + b[2] for b in blocks), "valid_pairs": s[-1],
-             "real_rows": tuple(slice(b[0], b[0] + b[2]) for b in blocks)}
+             "real_rows": tuple(slice(b[0], b[0] + b[2]) for b in blocks), "pair_source": (rulebook, meta)}
     padded = Rulebook(rulebook.neighbors, in_index, out_index, tuple(b[0] for b in blocks) + (padded_rows,), cache)
     mirrored = rulebook.neighbors.shape[0] - 1 - meta[4]
     found = rulebook.cache[key] = BucketedPairs(padded, meta[4], tuple(buckets), real, out_rows, mirrored)
@@ -304,12 +330,12 @@ def _bucket_products(gathered: torch.Tensor, block_weights: torch.Tensor, pairs:
 
 
 def gathered_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook,
-                     gather: RowGather, sum_pairs: PairSum) -> torch.Tensor:
+                     gather: RowGather, sum_pairs: PairSum, pad_rows: PadRows | None = None) -> torch.Tensor:
     """``forward`` as one gather of all pairs' input rows (``bucketed_pairs``' layout), a batched GEMM per bucket
     of offsets, one sum per output (see above). features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None
-    -> [N, C_out]."""
+    -> [N, C_out]; ``pad_rows`` builds the layout's rows (``bucketed_pairs``)."""
     # the layout first: a new map's small host-to-device copy then finds no GEMM queued before it to wait for
-    pairs = bucketed_pairs(rulebook) if rulebook.starts[-1] else None
+    pairs = bucketed_pairs(rulebook, pad_rows=pad_rows) if rulebook.starts[-1] else None
     out = torch.empty((features.shape[0], weight.shape[2]), dtype=accumulation_dtype(features.dtype),
                       device=features.device)
     _centre(features, weight[weight.shape[0] // 2], bias, out)
@@ -321,14 +347,14 @@ def gathered_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.T
 
 
 def gathered_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: Rulebook,
-                      need_features: bool, need_weight: bool, gather: RowGather, sum_pairs: PairSum
-                      ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+                      need_features: bool, need_weight: bool, gather: RowGather, sum_pairs: PairSum,
+                      pad_rows: PadRows | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """``backward`` by ``gathered_forward``'s scheme on the transposed problem; its gather of ``grad_out`` rows
     also serves the weight gradient: pair (in p, out q) of offset o is the pair (in q, out p) of offset
     K - 1 - o, whose weight gradient sums x[q]^T grad_out[p]."""
     acc = accumulation_dtype(features.dtype)
     centre = weight.shape[0] // 2
-    pairs = bucketed_pairs(rulebook) if rulebook.starts[-1] else None
+    pairs = bucketed_pairs(rulebook, pad_rows=pad_rows) if rulebook.starts[-1] else None
     g_rows = None
     if pairs is not None:
         g_rows = grad_out.new_empty((pairs.rulebook.starts[-1], grad_out.shape[1]))
@@ -528,14 +554,18 @@ def weight_grad(grad_out: torch.Tensor, features: torch.Tensor, rulebook: Rulebo
     return grad.to(features.dtype)
 
 
-def driver_functions(cuda_rows: Callable[[torch.Tensor], tuple[RowGather, PairSum] | None],
+# the gathered driver's row kernels for some features: (gather, sum_pairs) or (gather, sum_pairs, pad_rows), or None
+RowKernels = tuple[RowGather, PairSum] | tuple[RowGather, PairSum, PadRows]
+
+
+def driver_functions(cuda_rows: Callable[[torch.Tensor], RowKernels | None],
                      plan_arrays: PlanArrays = torch_plan_arrays
                      ) -> tuple[Callable[..., torch.Tensor], Callable[..., tuple]]:
     """``(forward, backward)`` with ``forward``'s / ``backward``'s signatures: on the CPU the tiled driver on
-    torch's rows, its schedule from ``plan_arrays``; on CUDA the gathered one, with the row kernels
-    ``cuda_rows(features)`` returns (torch's where it returns None)."""
+    torch's rows, its schedule from ``plan_arrays``; on CUDA the gathered one, with the row kernels (and the
+    layout's row builder) ``cuda_rows(features)`` returns (torch's where it returns None)."""
 
-    def rows_of(t: torch.Tensor) -> tuple[RowGather, PairSum]:
+    def rows_of(t: torch.Tensor) -> RowKernels:
         return cuda_rows(t) or (torch_gather, torch_sum_pairs)
 
     def fast_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: Rulebook

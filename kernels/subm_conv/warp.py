@@ -195,11 +195,118 @@ def _pair_sum_rows(out: torch.Tensor, product: torch.Tensor) -> tuple[Any, Any, 
 def warp_sum_pairs(out: torch.Tensor, product: torch.Tensor, rulebook: reference.Rulebook) -> None:
     """``reference.PairSum``: out [N, C] += each output's pair rows of product [P, C], a vector of 16 bytes (or 8
     float16 into float32) at a time where the rows allow (``_pair_sum_rows``)."""
-    row_start, rows = reference.output_pairs(rulebook)
+    row_start, rows = reference.output_pairs(rulebook, warp_output_pairs)
     out_rows, product_rows, width = _pair_sum_rows(out, product)
     lanes = wc.channel_lanes(out, out.shape[1] // width)
     wc.launch(wc.sum_segment_rows, (out.shape[0], lanes),
               [product_rows, wc.karg(row_start), wc.karg(rows), lanes, out_rows], out)
+
+
+# The gathered driver's layout -------------------------------------------------------------------------------
+
+
+@wp.func
+def block_of_row(meta: wp.array2d(dtype=wp.int64), row: wp.int64) -> int:
+    """The block holding padded row ``row``: the last whose first padded row (meta[0]) is at most it."""
+    lo = int(0)
+    hi = meta.shape[1] - 1
+    while lo < hi:
+        mid = (lo + hi + 1) / 2
+        if meta[0, mid] <= row:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+@wp.kernel
+def pad_pair_rows(meta: wp.array2d(dtype=wp.int64), in_index: wp.array(dtype=wp.int64),
+                  out_index: wp.array(dtype=wp.int64), padded_in: wp.array(dtype=wp.int64),
+                  padded_out: wp.array(dtype=wp.int64), out_rows: wp.array(dtype=wp.int64),
+                  real: wp.array(dtype=wp.bool)):
+    """Padded row r: its block's pair (real first row + r's place in the block) or padding (in 0, out -1)."""
+    r = wp.tid()
+    row = wp.int64(r)
+    b = block_of_row(meta, row)
+    local = row - meta[0, b]
+    if local < meta[2, b]:
+        at = meta[1, b] + local
+        q = out_index[at]
+        padded_in[r] = in_index[at]
+        padded_out[r] = q
+        out_rows[r] = q
+        real[r] = True
+    else:
+        padded_in[r] = wp.int64(0)
+        padded_out[r] = wp.int64(-1)
+        out_rows[r] = wp.int64(0)
+        real[r] = False
+
+
+def warp_pad_rows(rulebook: reference.Rulebook, meta: torch.Tensor, padded_rows: int
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``reference.PadRows`` in one launch (the torch one takes about a dozen ops)."""
+    device = meta.device
+    padded_in, padded_out, out_rows = (torch.empty(padded_rows, dtype=torch.int64, device=device) for _ in range(3))
+    real = torch.empty(padded_rows, dtype=torch.bool, device=device)
+    wc.launch(pad_pair_rows, padded_rows, [wc.karg(meta), wc.karg(rulebook.in_index), wc.karg(rulebook.out_index),
+                                           wc.karg(padded_in), wc.karg(padded_out), wc.karg(out_rows), wc.karg(real)],
+              meta)
+    return padded_in, padded_out, out_rows, real
+
+
+@wp.kernel
+def count_output_pairs(neighbors: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """counts[n]: output n's pairs (its neighbours through every offset but the centre)."""
+    n = wp.tid()
+    num_offsets = neighbors.shape[0]
+    c = int(0)
+    for o in range(num_offsets):
+        if o != num_offsets / 2 and neighbors[o, n] >= 0:
+            c += 1
+    counts[n] = c
+
+
+@wp.kernel
+def fill_output_pairs(neighbors: wp.array2d(dtype=wp.int32), meta: wp.array2d(dtype=wp.int64),
+                      out_index: wp.array(dtype=wp.int64), row_start: wp.array(dtype=wp.int32),
+                      rows: wp.array(dtype=wp.int32)):
+    """Output n's padded rows in block order, from row_start[n]: in block b (offset meta[4, b]) n's pair sits at
+    its place among the offset's pairs, which are sorted by output (a binary search over them)."""
+    n = wp.tid()
+    j = row_start[n]
+    key = wp.int64(n)
+    for b in range(meta.shape[1]):
+        if neighbors[int(meta[4, b]), n] >= 0:
+            lo = meta[1, b]
+            hi = lo + meta[2, b] - wp.int64(1)
+            while lo < hi:
+                mid = (lo + hi) / wp.int64(2)
+                if out_index[mid] < key:
+                    lo = mid + wp.int64(1)
+                else:
+                    hi = mid
+            rows[j] = wp.int32(meta[0, b] + lo - meta[1, b])
+            j += 1
+
+
+def warp_output_pairs(rulebook: reference.Rulebook) -> tuple[torch.Tensor, torch.Tensor]:
+    """``reference.CsrBuild``: for a bucketed layout (``reference.bucketed_pairs``), two launches and a prefix sum
+    over its source rulebook; any other rulebook through ``reference.torch_output_pairs``."""
+    source = rulebook.cache.get("pair_source")
+    if source is None:
+        return reference.torch_output_pairs(rulebook)
+    original, meta = source
+    table = original.neighbors
+    n = table.shape[1]
+    counts = torch.empty(n, dtype=torch.int32, device=table.device)
+    wc.launch(count_output_pairs, n, [wc.karg(table), wc.karg(counts)], table)
+    row_start = torch.zeros(n + 1, dtype=torch.int32, device=table.device)
+    torch.cumsum(counts, 0, out=row_start[1:])
+    rows = torch.empty(rulebook.cache["valid_pairs"], dtype=torch.int32, device=table.device)
+    wc.launch(fill_output_pairs, n, [wc.karg(table), wc.karg(meta), wc.karg(original.out_index), wc.karg(row_start),
+                                     wc.karg(rows)], table)
+    return row_start, rows
 
 
 # The CPU driver's schedule ----------------------------------------------------------------------------------
@@ -279,8 +386,8 @@ def warp_plan_arrays(rulebook: reference.Rulebook, tile_rows: int
     return in_tiled, col, per_piece, row_start
 
 
-def _cuda_rows(features: torch.Tensor) -> tuple[reference.RowGather, reference.PairSum]:
-    return warp_gather, warp_sum_pairs
+def _cuda_rows(features: torch.Tensor) -> reference.RowKernels:
+    return warp_gather, warp_sum_pairs, warp_pad_rows
 
 
 forward, backward = reference.driver_functions(_cuda_rows, warp_plan_arrays)
