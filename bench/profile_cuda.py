@@ -2,12 +2,13 @@
 API) on the GPU machine (torch.profiler; Warp's kernels show under their generated names): where a call's time
 goes, kernels against host overhead.
 
-    python bench/profile_cuda.py [--ops lift subm scan] [--steps 5] [--rows 12] [--host]
+    python bench/profile_cuda.py [--ops lift subm scan tiny] [--steps 5] [--rows 12] [--host]
 
 For every case: the wall time of one call (synchronised), the summed GPU kernel time per call, and the kernels
 taking the most GPU time. A wall time far above the kernel time means the call is bound by the host (launches,
-small ops, syncs), not by its kernels; ``--host`` then lists the Python functions taking the most host time
-(cProfile, cumulative).
+small ops, syncs), not by its kernels; ``--host`` then lists the host-side ops (torch.profiler, self CPU time: aten
+ops, CUDA runtime calls) and the Python functions (cProfile, cumulative) taking the most host time. ``tiny``:
+``bench/host_ab.py``'s tiny calls (subm fwd+bwd, scatter, voxelize, lift), whose time is nearly all host time.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 import bench_camera_lift as lift_bench
+import host_ab
 import bench_selective_scan as scan_bench
 import bench_subm_conv as subm_bench
 from unilion.autograd.camera_lift import camera_lift
@@ -49,6 +51,10 @@ def report(name: str, fn: Callable[[], object], steps: int, rows: int, host: boo
     for e in sorted(kernels, key=lambda e: -e.self_device_time_total)[:rows]:
         print(f"  {e.self_device_time_total / 1e3 / steps:8.3f} ms  x{e.count // steps:<4d} {e.key[:110]}")
     if host:
+        ops = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CPU]
+        print("  host ops (torch.profiler, self CPU ms per call, calls per call):")
+        for e in sorted(ops, key=lambda e: -e.self_cpu_time_total)[:rows * 2]:
+            print(f"  {e.self_cpu_time_total / 1e3 / steps:8.3f} ms  x{e.count / steps:<6.1f} {e.key[:100]}")
         profiler = cProfile.Profile()
         profiler.enable()
         for _ in range(steps):
@@ -109,7 +115,7 @@ def scan_cases() -> dict[str, Callable[[], object]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ops", nargs="+", default=["lift", "subm"], choices=["lift", "subm", "scan"])
+    parser.add_argument("--ops", nargs="+", default=["lift", "subm"], choices=["lift", "subm", "scan", "tiny"])
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--rows", type=int, default=12)
     parser.add_argument("--host", action="store_true", help="also list the Python functions by host time")
@@ -123,6 +129,8 @@ def main() -> None:
         cases.update(subm_cases(torch.float16))
     if "scan" in args.ops:
         cases.update(scan_cases())
+    if "tiny" in args.ops:
+        cases.update({f"tiny {name}": fn for name, fn in host_ab.cases(torch.device("cuda")).items()})
     for name, fn in cases.items():
         report(name, fn, args.steps, args.rows, args.host)
 
