@@ -278,8 +278,7 @@ def exclusive_scan(values: torch.Tensor, total: bool = True) -> tuple[torch.Tens
     """Exclusive prefix sum of int32 ``values`` [n] and the total (a host sync; None when not asked).
 
     On CUDA, and on the CPU below ``WARP_SCAN_MIN_CPU`` values, torch's cumsum (two ops); Warp's ``array_scan``
-    for long CPU arrays. Its wrapper's host time (about 0.4 ms a call on the GPU machine in the eighth session's
-    lift profile) made it the largest host cost of the dense unique there."""
+    for long CPU arrays. On the H100 machine's host both cost the same for 1e4 values (22.5 vs 24.0 us)."""
     n = values.shape[0]
     if n == 0:
         return torch.empty_like(values), 0 if total else None

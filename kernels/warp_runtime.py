@@ -168,23 +168,19 @@ _replays = threading.local()  # a recorded launch is mutable state: one per thre
 
 
 class _Replay:
-    """A recorded launch and what was last set on it: the dimensions and the scalar arguments (None at array
-    positions). Array arguments are reset to an empty descriptor after each launch, so no tensor is kept alive."""
+    """A recorded launch and what was last set on it: the dimensions, the positions of the kernel's array
+    arguments (fixed by its signature) and the other arguments' values (``_scalar_key``). The array arguments are
+    reset to an empty descriptor after each launch, so no tensor is kept alive."""
 
-    __slots__ = ("command", "dim", "scalars")
+    __slots__ = ("command", "dim", "arrays", "scalars")
 
-    def __init__(self, command: Any, dim: Any, scalars: list[Any]):
-        self.command, self.dim, self.scalars = command, dim, scalars
+    def __init__(self, command: Any, dim: Any, arrays: tuple[int, ...], scalars: dict[int, Any]):
+        self.command, self.dim, self.arrays, self.scalars = command, dim, arrays, scalars
 
 
 @functools.cache
 def _null_descriptor() -> Any:
     return _descriptor_type()(0, 0, 1, (0,), [0])
-
-
-def _is_array(arg: Any) -> bool:
-    """A ``kernel_array`` descriptor (a ctypes struct) or a ``wp.array``."""
-    return isinstance(arg, (ctypes.Structure, warp().array))
 
 
 def _scalar_key(arg: Any) -> Any:
@@ -201,7 +197,7 @@ def _total(dim: Any) -> int:
     return dim if isinstance(dim, int) else math.prod(dim)
 
 
-def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int) -> Any:
+def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int) -> _Replay:
     """This thread's recorded launch of ``kernel`` on ``like``'s device, set to ``dim`` and ``inputs``."""
     replays = getattr(_replays, "table", None)
     if replays is None:
@@ -211,24 +207,28 @@ def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_
     if replay is None:  # record: Warp packs and checks every argument once
         command = warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), block_dim=block_dim,
                                 record_cmd=True)
-        replays[key] = _Replay(command, dim, [None if _is_array(a) else _scalar_key(a) for a in inputs])
-        return command
+        is_array = warp().types.is_array
+        arrays = tuple(i for i, a in enumerate(kernel.adj.args) if is_array(a.type))
+        scalars = {i: _scalar_key(a) for i, a in enumerate(inputs) if i not in arrays}
+        replay = replays[key] = _Replay(command, dim, arrays, scalars)
+        return replay
     command = replay.command
     if dim != replay.dim:
         command.set_dim(dim)
         replay.dim = dim
-    scalars = replay.scalars
-    for i, arg in enumerate(inputs):
+    for i in replay.arrays:
+        arg = inputs[i]
         if isinstance(arg, ctypes.Structure):
             command.set_param_at_index_from_ctype(i, arg)
-        elif _is_array(arg) or scalars[i] is None:
-            command.set_param_at_index(i, arg)  # Warp packs and checks it
-        else:
-            value = _scalar_key(arg)
-            if value != scalars[i]:
-                command.set_param_at_index(i, arg)
-                scalars[i] = value
-    return command
+        else:  # a wp.array: Warp packs and checks it
+            command.set_param_at_index(i, arg)
+    scalars = replay.scalars
+    for i, previous in scalars.items():
+        value = _scalar_key(inputs[i])
+        if value != previous:
+            command.set_param_at_index(i, inputs[i])  # Warp packs and checks it
+            scalars[i] = value
+    return replay
 
 
 def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_dim: int | None = None) -> None:
@@ -239,14 +239,13 @@ def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_d
     if not REPLAY_LAUNCHES or len(inputs) != len(kernel.adj.args) or _total(dim) == 0:
         warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream, block_dim=block_dim)
         return
-    command = _replay(kernel, dim, inputs, like, block_dim)
+    replay = _replay(kernel, dim, inputs, like, block_dim)
     try:
-        command.launch(stream)
+        replay.command.launch(stream)
     finally:
         null = _null_descriptor()
-        for i, arg in enumerate(inputs):
-            if _is_array(arg):
-                command.set_param_at_index_from_ctype(i, null)
+        for i in replay.arrays:
+            replay.command.set_param_at_index_from_ctype(i, null)
 
 
 @contextlib.contextmanager
