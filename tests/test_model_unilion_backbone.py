@@ -157,34 +157,45 @@ def grads_by_module(model: UniLIONBackbone) -> dict[str, str]:
 def test_input_sets_forward_backward_with_shared_weights(setting, model, items):
     """One model runs L, LT, LC, LCT (those its config has); every module that takes part gets a gradient in every
     parameter (stochastic depth off); the camera encoder gets none without C and the temporal Linear none without
-    T (zero on a frame without memory)."""
+    T (zero on a frame without memory). With checkpointed 3D blocks too."""
     frames = [batch_of(setting, it) for it in items["a"][:2]]
     model.train()
     weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "tracked" not in k}
     sets = input_sets(model)
     assert sets == (list(INPUT_SETS) if setting.config != "paper_lc" else ["L", "LC"])
-    for inputs in sets:
-        model.reset_memory()
-        for k, batch in enumerate(frames):
-            model.zero_grad(set_to_none=True)
-            with without_drop_path(model):
-                out = model(batch, inputs)
-            assert out.inputs == inputs
-            assert out.bev.shape == (1, model.out_channels, *model.bev_shape)
-            assert torch.isfinite(out.bev).all()
-            assert (out.counts["camera"] > 0) == ("C" in inputs) and out.counts["lidar"] > 0
-            assert (out.counts["temporal"] > 0) == ("T" in inputs and k == 1)
-            assert out.temporal_used.tolist() == [("T" in inputs and k == 1)]
-            assert (out.depth_loss is not None) == ("C" in inputs)
-            loss = out.bev.square().mean() + (out.depth_loss if out.depth_loss is not None else 0.0)
-            loss.backward()
-            grads = grads_by_module(model)
-            assert grads["lidar"] == grads["backbone3d"] == grads["bev"] == "all", (inputs, k, grads)
-            assert grads["camera"] == ("all" if "C" in inputs else "none"), (inputs, k, grads)
-            if model.temporal is not None:
-                assert grads["temporal"] == ("none" if "T" not in inputs else "all" if k == 1 else "zero"), (inputs, k)
+    default = model.checkpoint_blocks
+    # tiny runs with and without block checkpointing; the paper configs as they are set (paper_lct checkpoints)
+    for checkpoint in ([default] if setting.device == "cuda" else [False, True]):
+        model.checkpoint_blocks = checkpoint
+        # drop path stays off through backward too: a checkpointed block recomputes its forward there
+        with without_drop_path(model):
+            for inputs in sets:
+                check_input_set(model, frames, inputs)
+    model.checkpoint_blocks = default
     model.zero_grad(set_to_none=True)
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
+
+
+def check_input_set(model: UniLIONBackbone, frames: list[Batch], inputs: str) -> None:
+    """Two frames with ``inputs`` after a memory reset: outputs, counts, and which modules get gradients."""
+    model.reset_memory()
+    for k, batch in enumerate(frames):
+        model.zero_grad(set_to_none=True)
+        out = model(batch, inputs)
+        assert out.inputs == inputs
+        assert out.bev.shape == (1, model.out_channels, *model.bev_shape)
+        assert torch.isfinite(out.bev).all()
+        assert (out.counts["camera"] > 0) == ("C" in inputs) and out.counts["lidar"] > 0
+        assert (out.counts["temporal"] > 0) == ("T" in inputs and k == 1)
+        assert out.temporal_used.tolist() == [("T" in inputs and k == 1)]
+        assert (out.depth_loss is not None) == ("C" in inputs)
+        loss = out.bev.square().mean() + (out.depth_loss if out.depth_loss is not None else 0.0)
+        loss.backward()
+        grads = grads_by_module(model)
+        assert grads["lidar"] == grads["backbone3d"] == grads["bev"] == "all", (inputs, k, grads)
+        assert grads["camera"] == ("all" if "C" in inputs else "none"), (inputs, k, grads)
+        if model.temporal is not None:
+            assert grads["temporal"] == ("none" if "T" not in inputs else "all" if k == 1 else "zero"), (inputs, k)
 
 
 def test_output_shape_matches_config(setting, model, items):
