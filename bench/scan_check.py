@@ -1,9 +1,12 @@
 """Quick agreement check of the selective scan's default Warp schedule against the reference backend on one
 device: output, last state and every gradient, over a few shapes (a short sequence, a tail past the last full
 chunk, time-major and contiguous layouts, grouped B/C, with and without z). Seconds on a GPU; the test suite
-(tests/test_selective_scan.py) is the full check. Exits 1 when a relative difference exceeds the tolerance.
+(tests/test_selective_scan.py) is the full check. ``--plans`` also checks kernel-level schedules (names as
+``bench_selective_scan.parse_plan`` reads them), to tell which code path a failure is in. Exits 1 when a
+relative difference exceeds the tolerance.
 
     python bench/scan_check.py --device cuda
+    python bench/scan_check.py --device cuda --plans 64x2 64x2fs 64x2fsw 64x2fswp 64x2fswpe8m128
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ import sys
 
 import torch
 
-from bench_selective_scan import per_step
+from bench_selective_scan import parse_plan, per_step
 from unilion.autograd.selective_scan import selective_scan_fn
+from unilion.kernels.selective_scan import warp as warp_scan
 
 # (batch, dim, L, N, groups, gated, layout)
 CASES = [(2, 64, 7, 16, 1, True, "contiguous"), (2, 64, 130, 16, 1, True, "time-major"),
@@ -26,8 +30,9 @@ def relative(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.detach().double() - b.detach().double()).abs().max() / b.detach().double().abs().max().clamp_min(1e-30))
 
 
-def check(case: tuple, device: str) -> float:
-    """Largest relative difference of one case between the warp and reference backends."""
+def check(case: tuple, device: str, plan: str | None = None) -> float:
+    """Largest relative difference of one case between warp (the API, or the kernel-level ``plan``) and the
+    reference backend."""
     batch, dim, length, n, groups, gated, layout = case
     g = torch.Generator().manual_seed(length)
 
@@ -48,6 +53,13 @@ def check(case: tuple, device: str) -> float:
         grads = torch.autograd.grad((out * dy).sum() + (last * dlast).sum(),
                                     [v for v in leaves.values() if v is not None])
         results[backend] = [out, last, *grads]
+    if plan is not None:  # the same call at kernel level (B, C 4-D contiguous, no autograd), in the API's order
+        schedule = parse_plan(plan)
+        args = [inputs[k] for k in ("u", "delta", "A")] + [inputs["B"].contiguous(), inputs["C"].contiguous()]
+        args += [inputs["D"], inputs["z"], inputs["delta_bias"], True]
+        out, last, saved = warp_scan.forward(*args, True, schedule)
+        grads = warp_scan.backward(dy, dlast, *args, saved, schedule)
+        results["warp"] = [out, last, *(g for g in grads if g is not None)]
     return max(relative(a, b) for a, b in zip(results["warp"], results["reference"]))
 
 
@@ -55,12 +67,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--tolerance", type=float, default=1e-5)
+    parser.add_argument("--plans", nargs="*", default=[], metavar="CHUNKxSUB[flags][eN][mN]",
+                        help="kernel-level Warp schedules to check besides the API's default")
     args = parser.parse_args()
     worst = 0.0
-    for case in CASES:
-        error = check(case, args.device)
-        worst = max(worst, error)
-        print(f"{case}: max relative difference {error:.2e}", flush=True)
+    for plan in [None, *args.plans]:
+        for case in CASES:
+            error = check(case, args.device, plan)
+            worst = max(worst, error)
+            print(f"{plan or 'API'} {case}: max relative difference {error:.2e}", flush=True)
     print(f"{'ok' if worst <= args.tolerance else 'FAILED'}: worst {worst:.2e} (tolerance {args.tolerance:.0e})")
     sys.exit(0 if worst <= args.tolerance else 1)
 
