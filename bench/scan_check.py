@@ -30,9 +30,9 @@ def relative(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.detach().double() - b.detach().double()).abs().max() / b.detach().double().abs().max().clamp_min(1e-30))
 
 
-def check(case: tuple, device: str, plan: str | None = None) -> float:
-    """Largest relative difference of one case between warp (the API, or the kernel-level ``plan``) and the
-    reference backend."""
+def check(case: tuple, device: str, plans: list[str]) -> dict[str, float]:
+    """Largest relative difference of one case against the reference backend, per warp call: "API" (the default
+    schedule through ``selective_scan_fn``) and each kernel-level plan. The reference runs once."""
     batch, dim, length, n, groups, gated, layout = case
     g = torch.Generator().manual_seed(length)
 
@@ -46,21 +46,25 @@ def check(case: tuple, device: str, plan: str | None = None) -> float:
               "z": per_step(rand(batch, dim, length), layout) if gated else None, "delta_bias": rand(dim, scale=0.1)}
     dy = rand(batch, dim, length)
     dlast = rand(batch, dim, n)
-    results = {}
-    for backend in ("warp", "reference"):
+
+    def through_api(backend: str) -> list[torch.Tensor]:
         leaves = {k: v.detach().clone().requires_grad_(True) if v is not None else None for k, v in inputs.items()}
         out, last = selective_scan_fn(*leaves.values(), delta_softplus=True, return_last_state=True, backend=backend)
         grads = torch.autograd.grad((out * dy).sum() + (last * dlast).sum(),
                                     [v for v in leaves.values() if v is not None])
-        results[backend] = [out, last, *grads]
-    if plan is not None:  # the same call at kernel level (B, C 4-D contiguous, no autograd), in the API's order
+        return [out, last, *grads]
+
+    def at_kernel_level(plan: str) -> list[torch.Tensor]:  # B, C 4-D contiguous, no autograd; the API's order
         schedule = parse_plan(plan)
         args = [inputs[k] for k in ("u", "delta", "A")] + [inputs["B"].contiguous(), inputs["C"].contiguous()]
         args += [inputs["D"], inputs["z"], inputs["delta_bias"], True]
         out, last, saved = warp_scan.forward(*args, True, schedule)
         grads = warp_scan.backward(dy, dlast, *args, saved, schedule)
-        results["warp"] = [out, last, *(g for g in grads if g is not None)]
-    return max(relative(a, b) for a, b in zip(results["warp"], results["reference"]))
+        return [out, last, *(g for g in grads if g is not None)]
+
+    want = through_api("reference")
+    got = {"API": through_api("warp"), **{plan: at_kernel_level(plan) for plan in plans}}
+    return {name: max(relative(a, b) for a, b in zip(results, want)) for name, results in got.items()}
 
 
 def main() -> None:
@@ -71,11 +75,10 @@ def main() -> None:
                         help="kernel-level Warp schedules to check besides the API's default")
     args = parser.parse_args()
     worst = 0.0
-    for plan in [None, *args.plans]:
-        for case in CASES:
-            error = check(case, args.device, plan)
+    for case in CASES:
+        for name, error in check(case, args.device, args.plans).items():
             worst = max(worst, error)
-            print(f"{plan or 'API'} {case}: max relative difference {error:.2e}", flush=True)
+            print(f"{name} {case}: max relative difference {error:.2e}", flush=True)
     print(f"{'ok' if worst <= args.tolerance else 'FAILED'}: worst {worst:.2e} (tolerance {args.tolerance:.0e})")
     sys.exit(0 if worst <= args.tolerance else 1)
 

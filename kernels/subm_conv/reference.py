@@ -190,9 +190,14 @@ def torch_output_pairs(rulebook: Rulebook) -> tuple[torch.Tensor, torch.Tensor]:
     rows = rows[:rulebook.cache.get("valid_pairs", num_pairs)]
     counts = torch.zeros(n, dtype=torch.int64, device=out_index.device)
     counts.index_add_(0, out_index.clamp(min=0), valid.long())  # (bincount would sync on CUDA for its size)
-    row_start = torch.zeros(n + 1, dtype=torch.int32, device=out_index.device)
+    return csr_row_start(counts), rows
+
+
+def csr_row_start(counts: torch.Tensor) -> torch.Tensor:
+    """row_start int32 [N + 1] of a CSR from its rows' counts [N]: 0, then their running sum."""
+    row_start = torch.zeros(counts.shape[0] + 1, dtype=torch.int32, device=counts.device)
     torch.cumsum(counts, 0, out=row_start[1:])
-    return row_start, rows
+    return row_start
 
 
 def output_pairs(rulebook: Rulebook, build: CsrBuild | None = None) -> tuple[torch.Tensor, torch.Tensor]:

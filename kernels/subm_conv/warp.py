@@ -301,8 +301,7 @@ def warp_output_pairs(rulebook: reference.Rulebook) -> tuple[torch.Tensor, torch
     n = table.shape[1]
     counts = torch.empty(n, dtype=torch.int32, device=table.device)
     wc.launch(count_output_pairs, n, [wc.karg(table), wc.karg(counts)], table)
-    row_start = torch.zeros(n + 1, dtype=torch.int32, device=table.device)
-    torch.cumsum(counts, 0, out=row_start[1:])
+    row_start = reference.csr_row_start(counts)
     rows = torch.empty(rulebook.cache["valid_pairs"], dtype=torch.int32, device=table.device)
     wc.launch(fill_output_pairs, n, [wc.karg(table), wc.karg(meta), wc.karg(original.out_index), wc.karg(row_start),
                                      wc.karg(rows)], table)
