@@ -17,6 +17,10 @@ Each way is timed as:
 If the GPU time is well above the hidden time, the call is waiting on the host. If the hidden time is high too,
 the GPU work itself is the cost.
 
+``--stamps`` also splits the host time of the ``autograd.grad`` call at the Function's backward: from the call to
+the backward's entry (the engine's start: graph task, device-thread hand-off), the backward itself, and from its
+return to the call's return (the engine's finish: the other nodes, hand-back), by timestamps taken in the backward.
+
 Workloads:
 - scan: the paper's first block, (37, 256, 4096, 16) float32 time-major, with z, D, delta_bias and softplus;
 - lift: 6 cameras, 48x132 features, D 118, C 128, k 4, batch 1.
@@ -84,6 +88,47 @@ def lift_calls(device: str, batch: int = 1) -> dict[str, Callable[[], object]]:
     }
 
 
+class _Stamped:
+    """Within the block, ``fn_cls.backward`` records (entry, exit) ``perf_counter`` times in ``stamps``."""
+
+    def __init__(self, fn_cls: type) -> None:
+        self.fn_cls, self.stamps = fn_cls, []
+
+    def __enter__(self) -> list[tuple[float, float]]:
+        self.original = self.fn_cls.__dict__["backward"]
+        inner = self.original.__func__
+
+        def backward(ctx, *grads):
+            entry = time.perf_counter()
+            result = inner(ctx, *grads)
+            self.stamps.append((entry, time.perf_counter()))
+            return result
+
+        self.fn_cls.backward = staticmethod(backward)
+        return self.stamps
+
+    def __exit__(self, *exc: object) -> None:
+        self.fn_cls.backward = self.original
+
+
+def stamps(call: Callable[[], object], fn_cls: type, repeat: int, label: str, device: str) -> None:
+    """Median ms of the engine's start, the backward and the engine's finish of ``call`` (an autograd.grad)."""
+    parts: list[tuple[float, float, float]] = []
+    with _Stamped(fn_cls) as seen:
+        for _ in range(repeat + 2):
+            if device == "cuda":
+                torch.cuda.synchronize()
+            seen.clear()
+            t0 = time.perf_counter()
+            call()
+            t1 = time.perf_counter()
+            entry, exit_ = seen[0]
+            parts.append(((entry - t0) * 1e3, (exit_ - entry) * 1e3, (t1 - exit_) * 1e3))
+    start, body, finish = (statistics.median(p[i] for p in parts[2:]) for i in range(3))
+    print(f"{label:<22} engine start {start:.3f} ms, backward {body:.3f} ms, engine finish {finish:.3f} ms "
+          f"(host, median of {repeat})", flush=True)
+
+
 def measure(calls: dict[str, Callable[[], object]], device: str, repeat: int) -> None:
     cuda = device == "cuda"
     sync = torch.cuda.synchronize if cuda else (lambda: None)
@@ -129,12 +174,19 @@ def main() -> None:
     parser.add_argument("--ops", nargs="+", default=["scan", "lift"], choices=["scan", "lift"])
     parser.add_argument("--scan-shape", type=int, nargs=4, default=[37, 256, 4096, 16])
     parser.add_argument("--repeat", type=int, default=9)
+    parser.add_argument("--stamps", action="store_true", help="split autograd.grad's host time at the backward")
     args = parser.parse_args()
     print(f"backward breakdown on {torch.cuda.get_device_name() if args.device == 'cuda' else args.device}")
-    if "scan" in args.ops:
-        measure(scan_calls(args.device, args.scan_shape), args.device, args.repeat)
-    if "lift" in args.ops:
-        measure(lift_calls(args.device), args.device, args.repeat)
+    from unilion.autograd.camera_lift import CameraLiftFn
+    from unilion.autograd.selective_scan import SelectiveScanFn
+
+    for op, make, fn_cls in (("scan", lambda: scan_calls(args.device, args.scan_shape), SelectiveScanFn),
+                             ("lift", lambda: lift_calls(args.device), CameraLiftFn)):
+        if op in args.ops:
+            calls = make()
+            measure(calls, args.device, args.repeat)
+            if args.stamps:
+                stamps(calls[f"{op} autograd.grad"], fn_cls, args.repeat, f"{op} autograd.grad", args.device)
 
 
 if __name__ == "__main__":
