@@ -2,8 +2,9 @@
 # On the GPU machine (see ../shared/device/README.md), after Warp and Taichi are in /tmp/site:
 #   bash bench/device_check.sh
 # installs unilion into /tmp/proj, runs the CUDA tests and the GPU benchmarks; logs and JSON go to $OUT.
-# STEPS (space-separated: tests ops scan scan_check mixer subm lift profile breakdown launch host backbone backbone_ckpt
-# backbone_ref) picks a subset (breakdown: bench/backward_breakdown.py, BREAKDOWN_ARGS e.g. --ops scan)
+# STEPS (space-separated: tests ops scan scan_check mixer subm lift profile breakdown stamps launch host backbone
+# backbone_ckpt backbone_ref) picks a subset (breakdown: bench/backward_breakdown.py, BREAKDOWN_ARGS e.g. --ops scan;
+# stamps: bench/host_stamps.py, STAMPS_ARGS e.g. --ops lift)
 # (backbone: block checkpointing as each config sets it, paper_lct on, BACKBONE_ARGS=--no-checkpoint for none;
 # backbone_ckpt: batch 2 with block checkpointing, for the 40 GB target; BACKBONE_CONFIGS / BACKBONE_BATCHES /
 # BACKBONE_TAG / BACKBONE_REF_REPEAT / BACKBONE_REF_WARMUP narrow the backbone steps and name their files;
@@ -52,6 +53,7 @@ for name in $steps; do  # in the order given
     lift) step lift 120 python3 bench/bench_camera_lift.py --device cuda ${LIFT_ARGS:-} ;;
     profile) step profile 300 python3 bench/profile_cuda.py ${PROFILE_ARGS:-} ;;
     breakdown) step breakdown 200 python3 bench/backward_breakdown.py --device cuda ${BREAKDOWN_ARGS:-} ;;
+    stamps) step stamps 200 python3 bench/host_stamps.py --device cuda ${STAMPS_ARGS:-} ;;
     launch) step launch 60 python3 bench/launch_overhead.py --device cuda ;;
     host) step host 120 python3 bench/host_ab.py --device cuda ;;
     backbone) step backbone "${BACKBONE_TIMEOUT:-500}" python3 bench/bench_backbone.py --device cuda \
