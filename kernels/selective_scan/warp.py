@@ -1009,15 +1009,9 @@ def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.T
     On CPU the range is cut into shards of whole ``unit``-channel blocks run concurrently."""
     if count == 0:
         return
-    wp = warp_runtime.warp()
-    device = warp_runtime.device_of(like)
-    if like.device.type == "cuda":
-        wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device, stream=warp_runtime.stream_of(like),
-                  block_dim=block_dim or None)
-        return
-    shards = min(torch.get_num_threads(), count // unit)
-    if shards <= 1:
-        wp.launch(kernel, dim=count, inputs=[0, *inputs], device=device)
+    shards = 1 if like.device.type == "cuda" else min(torch.get_num_threads(), count // unit)
+    if shards <= 1:  # a replayed launch: ``wp.launch`` would pack all ~30 arguments anew (tens of us)
+        warp_runtime.launch(kernel, count, [0, *inputs], like=like, block_dim=block_dim or None)
         return
     units = count // unit
     bounds = [unit * (units * i // shards) for i in range(shards + 1)]
