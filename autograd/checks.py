@@ -16,16 +16,25 @@ def tensor(name: str, value: object, *, ndim: int | None = None, dtypes: Sequenc
     """Check that ``value`` is a tensor of the given rank, dtype family and shape (``None`` = any size)."""
     if not isinstance(value, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
-    if ndim is not None and value.dim() != ndim:
-        raise ValueError(f"{name}: expected a {ndim}-D tensor, got shape {tuple(value.shape)}")
+    actual = value.shape
+    if ndim is not None and len(actual) != ndim:
+        raise ValueError(f"{name}: expected a {ndim}-D tensor, got shape {tuple(actual)}")
     if dtypes is not None and value.dtype not in dtypes:
         names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
         raise TypeError(f"{name}: expected dtype in ({names}), got {str(value.dtype).replace('torch.', '')}")
-    if shape is not None:
-        if value.dim() != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
-            want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-            raise ValueError(f"{name}: expected shape {want}, got {tuple(value.shape)}")
+    if shape is not None and not _shape_matches(actual, shape):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {tuple(actual)}")
     return value
+
+
+def _shape_matches(actual: torch.Size, shape: Sequence[int | None]) -> bool:
+    if len(actual) != len(shape):
+        return False
+    for want, got in zip(shape, actual):  # a loop, not any(): these checks run on every call of every op
+        if want is not None and want != got:
+            return False
+    return True
 
 
 def same_device(names_and_tensors: Sequence[tuple[str, torch.Tensor]]) -> torch.device:

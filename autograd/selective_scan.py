@@ -60,6 +60,11 @@ def _check_bc(name: str, value: object, batch: int, dim: int, n: int, length: in
     return value
 
 
+def _as(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``t.to(dtype)``, without the call where it is already of ``dtype`` (a tenth of the host time)."""
+    return t if t.dtype == dtype else t.to(dtype)
+
+
 def _check_flag(name: str, value: object) -> bool:
     if not isinstance(value, bool):
         raise TypeError(f"{name}: expected a bool, got {type(value).__name__}")
@@ -105,10 +110,10 @@ def selective_scan_fn(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: 
 
     compute = torch.float64 if any(t.dtype == torch.float64 for _, t in present) else torch.float32
     per_step = ("u", "delta", "z")  # any strides; the small per-channel and B/C tensors contiguous
-    args = [None if t is None else t.to(compute) if name in per_step else t.to(compute).contiguous()
+    args = [None if t is None else _as(t, compute) if name in per_step else _as(t, compute).contiguous()
             for name, t in named]
     result = SelectiveScanFn.apply(*args, delta_softplus, return_last_state, name)
     if return_last_state:
         out, last = result
-        return out.to(u.dtype), last
-    return result.to(u.dtype)
+        return _as(out, u.dtype), last
+    return _as(result, u.dtype)
