@@ -13,10 +13,12 @@ Conventions (BEVDet / BEVFusion):
 - Feature pixel (row i, column j) at stride s sits at image pixel (v, u) = (i * step_v, j * step_u) with
   step = (s * size - 1) / (size - 1): BEVDet's frustum ``linspace(0, W_img - 1, W_feat)``.
 
-Geometry is evaluated in float64 on the host: the camera tensors come over in one device-to-host copy, the
-value checks and the per-camera matrices are numpy (a few dozen tiny matrices: on a GPU each torch op would
-be a kernel launch), and the parameter rows go back as one float64 [B*N, 18] tensor, so every backend gets
-the same numbers; the layouts of the rows are documented in ``unilion.kernels.camera_lift.reference``.
+Geometry is evaluated in float64 on the host: the camera tensors come over in one device-to-host copy (CPU
+float64 tensors are read in place), the value checks and the per-camera matrices are numpy (a few dozen tiny
+matrices: on a GPU each torch op would be a kernel launch; each numpy call costs microseconds, so the matrices
+go through the checks and inverses as one stack), and the parameter rows go back as one float64 [B*N, 18]
+tensor, so every backend gets the same numbers; the layouts of the rows are documented in
+``unilion.kernels.camera_lift.reference``.
 """
 
 from __future__ import annotations
@@ -63,13 +65,18 @@ def check_depth_bins(value: object) -> tuple[float, float, float]:
 
 
 class Cameras(NamedTuple):
-    """Checked cameras on the host: float64 numpy arrays; augmentation not given is identity."""
+    """Checked cameras on the host, float64 numpy arrays (those of CPU float64 tensors may be views of them:
+    read only); augmentation not given is identity. The inverses come out of the invertibility checks."""
 
     cam2ego: np.ndarray  # (B, N, 4, 4)
     intrinsics: np.ndarray  # (B, N, 3, 3)
     img_aug_rot: np.ndarray  # (B, N, 3, 3)
     img_aug_trans: np.ndarray  # (B, N, 3)
     bev_aug: np.ndarray  # (B, 4, 4)
+    image_affine: np.ndarray  # (B, N, 3, 3): the image augmentation as one homogeneous matrix
+    inverse_intrinsics: np.ndarray  # (B, N, 3, 3)
+    inverse_image_affine: np.ndarray  # (B, N, 3, 3)
+    inverse_rotation: np.ndarray | None  # (B, N, 3, 3): of cam2ego[..., :3, :3] if need_cam2ego_inverse
 
 
 def check_cameras(cam2ego: object, intrinsics: object, img_aug_rot: object, img_aug_trans: object,
@@ -79,7 +86,8 @@ def check_cameras(cam2ego: object, intrinsics: object, img_aug_rot: object, img_
 
     ``batch`` / ``cams`` are the counts the other inputs imply (taken from cam2ego when None). None image
     augmentation means identity. ``bev_aug``: a ``check_bev_aug`` result (None: identity), copied along.
-    The given tensors reach the host in one device-to-host copy (the only sync); the value checks run there.
+    The given tensors reach the host in one device-to-host copy (the only sync; CPU float64 tensors are read
+    in place); the value checks run there, and give the inverses the parameters need.
     """
     checks.tensor("cam2ego", cam2ego, ndim=4, dtypes=checks.FLOAT_DTYPES)
     if batch is not None and cam2ego.shape[0] != batch:
@@ -100,27 +108,39 @@ def check_cameras(cam2ego: object, intrinsics: object, img_aug_rot: object, img_
         raise ValueError(f"cam2ego: expected device {device}, got {cam2ego.device}")
     checks.same_device(named)
 
+    rot_given, trans_given = img_aug_rot is not None, img_aug_trans is not None
     cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug = _to_host(
         [cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug])
-    if img_aug_rot is None:
-        img_aug_rot = np.broadcast_to(np.eye(3), (batch, cams, 3, 3))
-    if img_aug_trans is None:
+    if not rot_given:
+        img_aug_rot = _identities((batch, cams), _EYE3)
+    if not trans_given:
         img_aug_trans = np.zeros((batch, cams, 3))
     if bev_aug is None:
-        bev_aug = np.broadcast_to(np.eye(4), (batch, 4, 4))
+        bev_aug = _identities((batch,), _EYE4)
+    image_affine = _image_affine(img_aug_rot, img_aug_trans) if rot_given or trans_given else img_aug_rot
 
-    matrices = [intrinsics, img_aug_rot] + ([cam2ego[..., :3, :3]] if need_cam2ego_inverse else [])
-    singular = _singular(np.stack(matrices)).reshape(len(matrices), -1).any(1)
-    if singular[0]:
-        raise ValueError("intrinsics: every camera matrix must be invertible")
-    if singular[1]:
-        raise ValueError("img_aug_rot: every image-augmentation matrix must be invertible")
-    if (img_aug_rot[..., 2, :] != (0.0, 0.0, 1.0)).any() or (img_aug_trans[..., 2] != 0).any():
-        raise ValueError("img_aug_rot: image augmentation must be a 2-D affine map: last row of img_aug_rot "
-                         "(0, 0, 1) and img_aug_trans[..., 2] == 0")
-    if need_cam2ego_inverse and singular[2]:
-        raise ValueError("cam2ego: the rotation part of every camera pose must be invertible")
-    return Cameras(cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug)
+    # one stack: the matrices under test (intrinsics, img_aug_rot if given, the cam2ego rotation if asked), then
+    # the image affine (inverted, not tested; always there, so k >= 2: see _adjugates); augmentation not given
+    # is identity and needs no check
+    tested = [intrinsics] + ([img_aug_rot] if rot_given else []) + (
+        [cam2ego[..., :3, :3]] if need_cam2ego_inverse else [])
+    with np.errstate(all="ignore"):
+        stacked, adjugates, dets = _adjugates(tested + [image_affine])
+        invertible = np.logical_and.reduce(_invertible(stacked[:len(tested)], dets[:len(tested)]), axis=(1, 2))
+        if not invertible[0]:
+            raise ValueError("intrinsics: every camera matrix must be invertible")
+        if rot_given and not invertible[1]:
+            raise ValueError("img_aug_rot: every image-augmentation matrix must be invertible")
+        if (rot_given and np.count_nonzero(img_aug_rot[..., 2, :] != _AFFINE_ROW)) or (
+                trans_given and np.count_nonzero(img_aug_trans[..., 2])):
+            raise ValueError("img_aug_rot: image augmentation must be a 2-D affine map: last row of img_aug_rot "
+                             "(0, 0, 1) and img_aug_trans[..., 2] == 0")
+        if need_cam2ego_inverse and not invertible[-1]:
+            raise ValueError("cam2ego: the rotation part of every camera pose must be invertible")
+        inverses = adjugates / dets[..., None, None]
+    return Cameras(cam2ego, intrinsics, img_aug_rot, img_aug_trans, bev_aug, image_affine,
+                   inverse_intrinsics=inverses[0], inverse_image_affine=inverses[-1],
+                   inverse_rotation=inverses[len(tested) - 1] if need_cam2ego_inverse else None)
 
 
 def check_bev_aug(bev_aug: object, batch: int, device: torch.device) -> torch.Tensor | None:
@@ -134,9 +154,12 @@ def check_bev_aug(bev_aug: object, batch: int, device: torch.device) -> torch.Te
 
 
 def _to_host(tensors: Sequence[torch.Tensor | None]) -> list[np.ndarray | None]:
-    """float64 numpy copies of small float tensors of one device (None stays None), in one device-to-host
-    copy."""
+    """C-contiguous float64 numpy arrays of small float tensors of one device (None stays None): CPU float64
+    tensors read in place (copied only where not contiguous), any others in one device-to-host copy."""
     given = [t for t in tensors if t is not None]
+    if given[0].is_cpu and all(t.dtype == torch.float64 for t in given):
+        return [None if t is None else np.ascontiguousarray((t.detach() if t.requires_grad else t).numpy())
+                for t in tensors]
     with torch.no_grad():
         flat = torch.cat([t.reshape(-1) for t in given]).to("cpu", torch.float64).numpy()
     out, start = [], 0
@@ -149,33 +172,43 @@ def _to_host(tensors: Sequence[torch.Tensor | None]) -> list[np.ndarray | None]:
     return out
 
 
-_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])  # index i + 1, i + 2 (mod 3)
+_EYE3, _EYE4 = np.eye(3), np.eye(4)
+_AFFINE_ROW = np.array([0.0, 0.0, 1.0])  # the last row of an affine img_aug_rot
 
 
-def _adjugate(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(adjugate (..., 3, 3), determinant (...)) of (..., 3, 3) float64 matrices by cofactors.
+def _identities(shape: tuple[int, ...], eye: np.ndarray) -> np.ndarray:
+    """float64 (*shape, n, n): copies of the n x n identity ``eye`` (np.broadcast_to costs 4-6 us)."""
+    out = np.empty((*shape, *eye.shape))
+    out[...] = eye
+    return out
 
-    Row i of the cofactor matrix is the cross product of rows i + 1 and i + 2, written out (np.cross costs
-    tens of microseconds a call); the determinant is row 0 dotted with its cofactor row.
+
+def _adjugates(matrices: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stack (k, ..., 3, 3), adjugates (k, ..., 3, 3), determinants (k, ...)) of k float64 (..., 3, 3) arrays
+    of one shape, by cofactors.
+
+    The stack is written with its rows and columns wrapped around (5 x 5: index 3, 4 = 0, 1), so that every
+    cofactor m[i+1, j+1] m[i+2, j+2] - m[i+1, j+2] m[i+2, j+1] (row i: the cross product of rows i + 1 and
+    i + 2) is a product of plain slices; the determinant is row 0 dotted with its cofactor row. The stack is
+    in Fortran order (entry-major) like the fancy-indexed cofactors before it: for k >= 2, np.matmul with an
+    inverse (adjugate / det) takes numpy's own loop, not BLAS, and the parameters keep their bits.
     """
-    a, b = m[..., _NEXT, :], m[..., _AFTER, :]
-    cofactors = a[..., _NEXT] * b[..., _AFTER] - a[..., _AFTER] * b[..., _NEXT]
-    return np.swapaxes(cofactors, -1, -2), (m[..., 0, :] * cofactors[..., 0, :]).sum(-1)
+    wrapped = np.empty((len(matrices), *matrices[0].shape[:-2], 5, 5), order="F")
+    for k, m in enumerate(matrices):
+        wrapped[k, ..., :3, :3] = m
+    wrapped[..., 3:, :3] = wrapped[..., :2, :3]
+    wrapped[..., 3:] = wrapped[..., :2]
+    cofactors = wrapped[..., 1:4, 1:4] * wrapped[..., 2:5, 2:5] - wrapped[..., 1:4, 2:5] * wrapped[..., 2:5, 1:4]
+    stacked = wrapped[..., :3, :3]
+    return stacked, cofactors.swapaxes(-1, -2), np.add.reduce(stacked[..., 0, :] * cofactors[..., 0, :], -1)
 
 
-@np.errstate(all="ignore")
-def _singular(m: np.ndarray) -> np.ndarray:
-    """bool (...): whether each (..., 3, 3) matrix is singular, by the scale-free volume of its rows
-    |det| / (product of the row norms) (1 for orthogonal rows, 0 for dependent ones): at most _MIN_VOLUME,
-    or NaN (NaN / Inf entries)."""
-    volume = np.abs(_adjugate(m)[1]) / np.linalg.norm(m, axis=-1).prod(-1)
-    return ~(volume > _MIN_VOLUME)
-
-
-def inverse_3x3(m: np.ndarray) -> np.ndarray:
-    """Inverse of (..., 3, 3) invertible float64 matrices: adjugate over determinant."""
-    adjugate, det = _adjugate(m)
-    return adjugate / det[..., None, None]
+def _invertible(m: np.ndarray, det: np.ndarray) -> np.ndarray:
+    """bool (...): whether each (..., 3, 3) matrix (determinant ``det``) passes the scale-free volume test:
+    |det| / (product of the row norms) (1 for orthogonal rows, 0 for dependent ones) above _MIN_VOLUME; False
+    for NaN (NaN / Inf entries). Run under ``np.errstate(all="ignore")``."""
+    volume = np.abs(det) / np.multiply.reduce(np.sqrt(np.add.reduce(m * m, -1)), -1)
+    return volume > _MIN_VOLUME
 
 
 def _image_affine(img_aug_rot: np.ndarray, img_aug_trans: np.ndarray) -> np.ndarray:
@@ -198,21 +231,20 @@ def lift_params(cameras: Cameras, device: torch.device) -> torch.Tensor:
     A feature pixel at image pixel (u, v) and depth d lifts to o + d * M @ (A @ (u, v, 1), 1).
     """
     bev_rot = cameras.bev_aug[:, None, :3, :3]
-    inverse_k, inverse_aug = inverse_3x3(np.stack([cameras.intrinsics,
-                                                   _image_affine(cameras.img_aug_rot, cameras.img_aug_trans)]))
-    m = bev_rot @ cameras.cam2ego[..., :3, :3] @ inverse_k
+    m = bev_rot @ cameras.cam2ego[..., :3, :3] @ cameras.inverse_intrinsics
     o = (bev_rot @ cameras.cam2ego[..., :3, 3:])[..., 0] + cameras.bev_aug[:, None, :3, 3]
-    return _upload([m, o, inverse_aug[..., :2, :]], device)
+    return _upload([m, o, cameras.inverse_image_affine[..., :2, :]], device)
 
 
 def projection_params(cameras: Cameras, device: torch.device) -> torch.Tensor:
     """float64 [B*N, 18] rows (P = K @ ego2cam[:3] (3x4), image affine (2x3)) on ``device``; the cameras
     checked with ``need_cam2ego_inverse``."""
-    rotation_inv = inverse_3x3(cameras.cam2ego[..., :3, :3])
+    rotation_inv = cameras.inverse_rotation
+    if rotation_inv is None:
+        raise ValueError("cameras: projection_params needs cameras checked with need_cam2ego_inverse=True")
     ego2cam = np.concatenate([rotation_inv, -(rotation_inv @ cameras.cam2ego[..., :3, 3:])], axis=-1)
     p = cameras.intrinsics @ ego2cam
-    aug = _image_affine(cameras.img_aug_rot, cameras.img_aug_trans)[..., :2, :]
-    return _upload([p, aug], device)
+    return _upload([p, cameras.image_affine[..., :2, :]], device)
 
 
 def perturb_extrinsics(cam2ego: torch.Tensor, level: str | Sequence[float],
