@@ -426,9 +426,10 @@ def lift_forward_bounded(depth_probs: torch.Tensor, rows: torch.Tensor, params: 
 def take_bounded(result: BoundedLift) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``lift_forward``'s results copied out of a ``BoundedLift`` (a CUDA graph's buffers): reads the voxel count
     (the one host sync)."""
+    # the copies that need no count first: their host time overlaps the graph's run, not the wait after it
+    inverse, bins, weights = result.inverse.clone(), result.bins.clone(), result.weights.clone()
     m = int(result.voxels.item())
-    return (result.coords[:m].clone(), result.features[:m].clone(), result.inverse.clone(), result.bins.clone(),
-            result.weights.clone())
+    return result.coords[:m].clone(), result.features[:m].clone(), inverse, bins, weights
 
 
 def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Tensor, bins: torch.Tensor,
