@@ -1,0 +1,199 @@
+"""Submanifold convolution as an implicit GEMM in Warp tiles: the neighbour table read directly by one kernel per
+pass, no gathered pair rows, no per-output sums.
+
+Forward (``implicit_forward``): a block per (tile of ``TILE_M`` output rows, tile of output channels) keeps a float32
+accumulator tile; per offset it loads the tile's row of ``neighbors``, then per slice of input channels gathers the
+neighbours' feature rows (``tile_load_indexed``: a -1 index reads as zeros) and multiplies them into the accumulator
+by the offset's weight slice (``tile_matmul``: cuBLASDx on CUDA, a scalar GEMM on the CPU). Offsets with no
+neighbour in the row tile are skipped through ``active_tiles``' mask (the branch is uniform per block, so the
+cooperative tile calls stay legal). The feature gradient is the same kernel on the transposed problem: for a
+submanifold map, neighbors[o, i] = j exactly when neighbors[K - 1 - o, j] = i (offset K - 1 - o is the opposite
+displacement), so grad_x[j] = sum_o g[neighbors[o, j]] @ weight[K - 1 - o]^T (``reference.transposed_weight``).
+
+Weight gradient (``implicit_weight_grad``): grad_w[o] = sum_i x[neighbors[o, i]]^T g[i], a block per (offset, chunk
+of row tiles, input-channel tile, output-channel tile) summing its chunk's row tiles into a float32 partial; the
+partials of the chunks are added by torch (deterministic: no atomics).
+
+Shapes need not be multiples of the tiles: tile loads past an array's end read zeros and stores past it are
+dropped (Warp's bounds-checked tile_load / tile_load_indexed / tile_store), so a partial last row tile or channel
+tile only wastes work. Rows past N of the last row tile read index 0 from ``neighbors`` (a real row): harmless in
+the forward, whose rows are independent and past-N rows are never stored; the weight gradient, which sums over rows,
+maps them to -1 (zeros).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import torch
+
+from unilion.kernels import warp_common as wc
+from unilion.kernels import warp_runtime
+
+wp = wc.wp
+
+TILE_M = 64  # output rows a block (the forward) and rows a step (the weight gradient); also the mask's row tile
+BLOCK_THREADS = 128  # CUDA threads a block (the CPU runs a block on one thread)
+WEIGHT_GRAD_BLOCKS = int(os.environ.get("UNILION_SUBM_IMPLICIT_WGRAD_BLOCKS", "1024"))  # CUDA: blocks to aim for
+_DTYPES = {torch.float16: "float16", torch.bfloat16: "bfloat16", torch.float32: "float32"}
+# bfloat16 tile_matmul needs the module without adjoints; none of these kernels is differentiated by Warp anyway
+_OPTIONS = {"enable_backward": False}
+wp.set_module_options(_OPTIONS)
+
+
+def _tile_override() -> tuple[int, int, int] | None:
+    """(TN, TK, threads) from ``UNILION_SUBM_IMPLICIT_TILES`` ("128,64,128"), for tuning on a GPU; None if unset."""
+    spec = os.environ.get("UNILION_SUBM_IMPLICIT_TILES")
+    if not spec:
+        return None
+    n, k, threads = (int(v) for v in spec.split(","))
+    return n, k, threads
+
+
+TILE_OVERRIDE = _tile_override()
+
+
+def _channel_tile(channels: int, largest: int) -> int:
+    """The smallest of 32, 64, ... ``largest`` that covers ``channels`` (``largest`` where none does)."""
+    tile = 32
+    while tile < largest and tile < channels:
+        tile *= 2
+    return tile
+
+
+def forward_tiles(c_in: int, c_out: int) -> tuple[int, int, int]:
+    """(TN, TK, CUDA threads) of the forward for C_in -> C_out: output channels a block (up to 128, so that a block
+    gathers each neighbour row once for 128 channels), input channels a GEMM step (up to 64)."""
+    if TILE_OVERRIDE is not None:
+        return TILE_OVERRIDE
+    return _channel_tile(c_out, 128), _channel_tile(c_in, 64), BLOCK_THREADS
+
+
+def weight_grad_tiles(c_in: int, c_out: int) -> tuple[int, int, int]:
+    """(input-channel tile, output-channel tile, CUDA threads) of the weight gradient: up to 64 x 64, so that 128
+    channels give 4 channel tiles an offset."""
+    return _channel_tile(c_in, 64), _channel_tile(c_out, 64), BLOCK_THREADS
+
+
+def implicit_supported(features: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether the implicit kernels take these operands: features [N, C_in] and weight [K, C_in, C_out], both
+    contiguous, of one dtype among float16, bfloat16 and float32. Any channel counts (bounds-checked tiles)."""
+    return (features.dtype in _DTYPES and weight.dtype == features.dtype and features.dim() == 2
+            and weight.dim() == 3 and features.is_contiguous() and weight.is_contiguous()
+            and features.shape[1] == weight.shape[1] and weight.shape[1] > 0 and weight.shape[2] > 0)
+
+
+@wp.kernel
+def active_offsets(neighbors: wp.array2d(dtype=wp.int32), tile_rows: int, mask: wp.array2d(dtype=wp.int32)):
+    """Thread (t, o): mask[t, o] = 1 if some output row of row tile t has a neighbour through offset o, else 0."""
+    t, o = wp.tid()
+    first = t * tile_rows
+    last = wp.min(first + tile_rows, neighbors.shape[1])
+    found = int(0)
+    n = first
+    while n < last and found == 0:
+        if neighbors[o, n] >= 0:
+            found = 1
+        n += 1
+    mask[t, o] = found
+
+
+def active_tiles(neighbors: torch.Tensor, tile_rows: int = TILE_M) -> torch.Tensor:
+    """int32 [ceil(N / tile_rows), K]: 1 where the row tile has a neighbour through the offset (the centre's column
+    is 1 for every tile), from neighbors int32 [K, N]. One launch; callers cache it per kernel map."""
+    num_offsets, n = neighbors.shape
+    mask = torch.empty((-(-n // tile_rows), num_offsets), dtype=torch.int32, device=neighbors.device)
+    if n:
+        warp_runtime.launch(active_offsets, tuple(mask.shape), [wc.karg(neighbors), tile_rows, wc.karg(mask)], neighbors)
+    return mask
+
+
+@functools.cache
+def _forward_kernel(scalar_name: str, tm: int, tn: int, tk: int) -> Any:
+    """The forward for features of Warp type ``scalar_name``: a block per (row tile, output-channel tile)."""
+    scalar = getattr(wp, scalar_name)
+
+    @wp.kernel(module="unique", module_options=_OPTIONS)
+    def implicit_conv(features: wp.array2d(dtype=scalar), weight: wp.array3d(dtype=scalar),
+                      bias: wp.array(dtype=scalar), neighbors: wp.array2d(dtype=wp.int32),
+                      mask: wp.array2d(dtype=wp.int32), out: wp.array2d(dtype=scalar)):
+        t, j = wp.tid()
+        row = t * tm
+        col = j * tn
+        acc = wp.tile_zeros(shape=(tm, tn), dtype=wp.float32)
+        for o in range(neighbors.shape[0]):
+            if mask[t, o] != 0:  # uniform per block
+                idx = wp.tile_load(neighbors[o], shape=tm, offset=row)
+                for k0 in range(0, features.shape[1], tk):
+                    a = wp.tile_load_indexed(features, indices=idx, shape=(tm, tk), offset=(0, k0), axis=0)
+                    b = wp.tile_load(weight[o], shape=(tk, tn), offset=(k0, col))
+                    wp.tile_matmul(a, b, acc)
+        if bias.shape[0] > 0:
+            acc += wp.tile_broadcast(wp.tile_astype(wp.tile_load(bias, shape=tn, offset=col), dtype=wp.float32),
+                                     shape=(tm, tn))
+        wp.tile_store(out, wp.tile_astype(acc, dtype=scalar), offset=(row, col))
+
+    return implicit_conv
+
+
+@functools.cache
+def _no_bias(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.empty(0, dtype=dtype, device=device)
+
+
+def _threads(like: torch.Tensor, threads: int) -> int:
+    """Threads a block on ``like``'s device: Warp runs a CPU block on one thread (unless its CPU blocks are on)."""
+    return threads if like.device.type == "cuda" or wp.config.enable_cpu_blocks else 1
+
+
+def implicit_forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                     neighbors: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """features [N, C_in], weight [K, C_in, C_out], bias [C_out] | None (one dtype: ``implicit_supported``),
+    neighbors int32 [K, N] -> out [N, C_out] in features' dtype, accumulated in float32. ``mask``: ``active_tiles``
+    of neighbors with ``TILE_M`` rows (built here when None)."""
+    n, c_in = features.shape
+    c_out = weight.shape[2]
+    out = torch.empty((n, c_out), dtype=features.dtype, device=features.device)
+    if n == 0:
+        return out
+    if mask is None:
+        mask = active_tiles(neighbors, TILE_M)
+    tn, tk, threads = forward_tiles(c_in, c_out)
+    threads = _threads(features, threads)
+    kernel = _forward_kernel(_DTYPES[features.dtype], TILE_M, tn, tk)
+    bias = _no_bias(features.dtype, features.device) if bias is None else bias
+    warp_runtime.launch(kernel, (mask.shape[0], -(-c_out // tn), threads),
+                        [wc.karg(features), wc.karg(weight), wc.karg(bias), wc.karg(neighbors), wc.karg(mask),
+                         wc.karg(out)], features, block_dim=threads)
+    return out
+
+
+def implicit_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, neighbors: torch.Tensor,
+                      need_features: bool, need_weight: bool, mask: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Gradients of ``implicit_forward`` (grad_out [N, C_out] in features' dtype) for features [N, C_in] and weight
+    [K, C_in, C_out], None where not needed; ``mask`` as ``implicit_forward``'s."""
+    if mask is None and features.shape[0] and (need_features or need_weight):
+        mask = active_tiles(neighbors, TILE_M)
+    grad_x = grad_w = None
+    if need_features:
+        # offset o of the transposed problem: the mirror offset's weight, transposed (see the module docstring)
+        grad_x = implicit_forward(grad_out, weight.flip(0).transpose(1, 2).contiguous(), None, neighbors, mask)
+    if need_weight:
+        grad_w = implicit_weight_grad(grad_out, features, neighbors, mask)
+    return grad_x, grad_w
+
+
+def implicit_weight_grad(grad_out: torch.Tensor, features: torch.Tensor, neighbors: torch.Tensor,
+                         mask: torch.Tensor | None = None) -> torch.Tensor:
+    """grad weight [K, C_in, C_out] in features' dtype: grad_w[o] = sum_i x[neighbors[o, i]]^T grad_out[i] over the
+    i with a neighbour. TEMPORARY (phase 1): torch gathers and GEMMs per offset, in float32."""
+    num_offsets = neighbors.shape[0]
+    x, g = features.float(), grad_out.float()
+    grad = torch.zeros((num_offsets, x.shape[1], g.shape[1]), dtype=torch.float32, device=features.device)
+    for o in range(num_offsets):
+        rows = (neighbors[o] >= 0).nonzero().squeeze(1)
+        grad[o] = x[neighbors[o, rows].long()].T @ g[rows]
+    return grad.to(features.dtype)

@@ -1,0 +1,197 @@
+"""The implicit-GEMM Warp kernels of submanifold convolution (``kernels/subm_conv/warp_implicit.py``) against the
+plain reference, on the CPU (Warp's tile kernels run there with a scalar GEMM, one thread a block)."""
+
+import math
+
+import pytest
+import torch
+
+import unilion.autograd.subm_conv as sc
+from unilion.kernels.subm_conv import reference
+from unilion.kernels.subm_conv import warp_implicit as wi
+from voxel_cases import random_coords
+
+SHAPE = (7, 9, 11)
+
+
+def lidar_like_coords(batch_size: int = 2, shape: tuple[int, int, int] = (6, 24, 40), keep: float = 0.6,
+                      seed: int = 0) -> torch.Tensor:
+    """int32 [N, 4] sorted by (b, z, y, x), as a voxelizer's unique keys: a gently sloping ground surface one or two
+    voxels thick plus a wall along x, thinned to a random ``keep`` fraction. Sorted rows make row tiles spatially
+    coherent, so many (row tile, offset) pairs have no neighbour at all (the skip path)."""
+    g = torch.Generator().manual_seed(seed)
+    z_size, y_size, x_size = shape
+    y, x = torch.meshgrid(torch.arange(y_size), torch.arange(x_size), indexing="ij")
+    sites = []
+    for b in range(batch_size):
+        ground = (1 + (x + 2 * y + 7 * b) // 23 % 2).flatten()  # steps of one voxel
+        thick = torch.rand(ground.shape, generator=g) < 0.3
+        surface = torch.stack((torch.full_like(ground, b), ground, y.flatten(), x.flatten()), 1)
+        raised = surface[thick] + torch.tensor((0, 1, 0, 0))
+        wz, wx = torch.meshgrid(torch.arange(2, z_size), torch.arange(x_size // 2), indexing="ij")
+        wall = torch.stack((torch.full_like(wz, b), wz, torch.full_like(wz, 3 + b), wx), -1).reshape(-1, 4)
+        sites += [surface, raised, wall]
+    coords = torch.unique(torch.cat(sites), dim=0)  # sorted rows: (b, z, y, x) order
+    coords = coords[torch.rand(coords.shape[0], generator=g) < keep]
+    return coords.to(torch.int32)
+
+
+def operands(n: int, c_in: int, c_out: int, seed: int = 0):
+    """float32 features [n, C_in], weight [27, C_in, C_out], bias [C_out], grad_out [n, C_out]."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, c_in, generator=g)
+    w = torch.randn(27, c_in, c_out, generator=g) / math.sqrt(27 * c_in)
+    return x, w, torch.randn(c_out, generator=g), torch.randn(n, c_out, generator=g)
+
+
+def case(name: str) -> tuple[torch.Tensor, tuple[int, int, int]]:
+    """(coords, spatial shape) of a named case."""
+    if name == "empty":
+        return torch.zeros((0, 4), dtype=torch.int32), SHAPE
+    if name == "one":
+        return torch.tensor([[0, 3, 4, 5]], dtype=torch.int32), SHAPE
+    if name == "random":  # 3 samples; N (266) not a multiple of TILE_M
+        return random_coords(300, 3, SHAPE, seed=4), SHAPE
+    return lidar_like_coords(), (6, 24, 40)
+
+
+def close(got: torch.Tensor, want: torch.Tensor, rel: float) -> None:
+    scale = float(want.abs().max()) if want.numel() else 1.0
+    torch.testing.assert_close(got.float(), want.float(), rtol=rel, atol=rel * scale)
+
+
+@pytest.fixture(scope="module")
+def lidar_map():
+    coords, shape = case("lidar")
+    return sc.build_kernel_map(coords, shape).rulebook
+
+
+def test_lidar_case_exercises_the_skip_path(lidar_map):
+    """The case the skip tests rely on: several row tiles, a partial last one, and both active and skipped
+    (row tile, offset) pairs outside the centre (whose column is all active)."""
+    n = lidar_map.neighbors.shape[1]
+    assert n > 3 * wi.TILE_M and n % wi.TILE_M
+    mask = wi.active_tiles(lidar_map.neighbors)
+    centre = mask[:, 13]
+    others = torch.cat((mask[:, :13], mask[:, 14:]), 1)
+    assert bool((centre == 1).all()) and 0 < int(others.sum()) < others.numel()
+
+
+@pytest.mark.parametrize("name", ["empty", "one", "random", "lidar"])
+@pytest.mark.parametrize("tile_rows", [wi.TILE_M, 5])
+def test_active_tiles_match_torch(name, tile_rows):
+    coords, shape = case(name)
+    table = sc.build_kernel_map(coords, shape).rulebook.neighbors
+    k, n = table.shape
+    tiles = -(-n // tile_rows)
+    padded = torch.full((k, tiles * tile_rows), -1, dtype=torch.int32)
+    padded[:, :n] = table
+    want = (padded.view(k, tiles, tile_rows) >= 0).any(2).T.int()
+    got = wi.active_tiles(table, tile_rows)
+    assert got.dtype == torch.int32 and got.shape == (tiles, k) and torch.equal(got, want)
+
+
+@pytest.mark.parametrize("name", ["empty", "one", "random", "lidar"])
+@pytest.mark.parametrize("channels", [(20, 40), (16, 8)], ids=str)  # not multiples of any tile; C_in != C_out
+@pytest.mark.parametrize("with_bias", [True, False])
+def test_forward_float32_matches_reference(name, channels, with_bias):
+    coords, shape = case(name)
+    rulebook = sc.build_kernel_map(coords, shape).rulebook
+    x, w, b, _ = operands(coords.shape[0], *channels)
+    b = b if with_bias else None
+    got = wi.implicit_forward(x, w, b, rulebook.neighbors)
+    assert got.dtype == torch.float32 and got.shape == (coords.shape[0], channels[1])
+    close(got, reference.forward(x, w, b, rulebook), 1e-5)
+
+
+@pytest.mark.parametrize("dtype, rel", [(torch.float16, 1e-2), (torch.bfloat16, 3e-2)])
+@pytest.mark.parametrize("with_bias", [True, False])
+def test_forward_half_matches_float32(lidar_map, dtype, rel, with_bias):
+    """Half inputs, float32 accumulation: within rel of the float32 result of the unrounded inputs, and closer to
+    the float32 result of the rounded inputs (one rounding of the output)."""
+    x, w, b, _ = operands(lidar_map.neighbors.shape[1], 20, 40, seed=1)
+    b = b if with_bias else None
+    rounded = [None if t is None else t.to(dtype) for t in (x, w, b)]
+    got = wi.implicit_forward(*rounded, lidar_map.neighbors)
+    assert got.dtype == dtype
+    close(got, reference.forward(x, w, b, lidar_map), rel)
+    exact = reference.forward(*[None if t is None else t.float() for t in rounded], lidar_map)
+    close(got, exact, {torch.float16: 2e-3, torch.bfloat16: 1e-2}[dtype])
+
+
+def test_forward_honours_the_mask(lidar_map):
+    """The mask only skips work: all ones gives the same result; clearing one active (row tile, offset) entry drops
+    exactly that offset's contribution to that tile's rows."""
+    x, w, b, _ = operands(lidar_map.neighbors.shape[1], 16, 8, seed=2)
+    mask = wi.active_tiles(lidar_map.neighbors)
+    want = wi.implicit_forward(x, w, b, lidar_map.neighbors, mask)
+    assert torch.equal(wi.implicit_forward(x, w, b, lidar_map.neighbors, torch.ones_like(mask)), want)
+    full_tiles = lidar_map.neighbors.shape[1] // wi.TILE_M
+    t, o = next((t, o) for t, o in mask.nonzero().tolist() if o != 13 and t < full_tiles)
+    cleared = mask.clone()
+    cleared[t, o] = 0
+    got = wi.implicit_forward(x, w, b, lidar_map.neighbors, cleared)
+    rows = torch.arange(t * wi.TILE_M, (t + 1) * wi.TILE_M)
+    index = lidar_map.neighbors[o, rows]
+    dropped = torch.zeros(rows.shape[0], w.shape[2])
+    dropped[index >= 0] = x[index[index >= 0].long()] @ w[o]
+    expected = want.clone()
+    expected[rows] -= dropped
+    assert float(dropped.abs().max()) > 0
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["random", "lidar"])
+def test_neighbors_are_mirror_symmetric(name):
+    """The transposed problem's premise: neighbors[o, i] = j exactly when neighbors[K - 1 - o, j] = i."""
+    coords, shape = case(name)
+    table = sc.build_kernel_map(coords, shape).rulebook.neighbors
+    k, n = table.shape
+    for o in range(k):
+        rows = (table[o] >= 0).nonzero().squeeze(1)
+        assert torch.equal(table[k - 1 - o, table[o, rows].long()].long(), rows)
+        assert int((table[o] >= 0).sum()) == int((table[k - 1 - o] >= 0).sum())
+
+
+def autograd_reference(grad_out, x, w, b, rulebook):
+    """Gradients of ``reference.forward`` by autograd (float32)."""
+    xx, ww = x.clone().requires_grad_(), w.clone().requires_grad_()
+    reference.forward(xx, ww, b, rulebook).backward(grad_out)
+    return xx.grad, ww.grad
+
+
+@pytest.mark.parametrize("name", ["empty", "one", "random", "lidar"])
+@pytest.mark.parametrize("need", [(True, True), (True, False), (False, True)], ids=str)
+def test_backward_float32_matches_autograd(name, need):
+    coords, shape = case(name)
+    rulebook = sc.build_kernel_map(coords, shape).rulebook
+    x, w, b, g = operands(coords.shape[0], 20, 40, seed=3)
+    want_x, want_w = autograd_reference(g, x, w, b, rulebook)
+    got_x, got_w = wi.implicit_backward(g, x, w, rulebook.neighbors, *need)
+    assert (got_x is None) != need[0] and (got_w is None) != need[1]
+    if need[0]:
+        assert got_x.dtype == torch.float32 and got_x.shape == x.shape
+        close(got_x, want_x, 1e-5)
+    if need[1]:
+        assert got_w.dtype == torch.float32 and got_w.shape == w.shape
+        close(got_w, want_w, 1e-5)
+
+
+@pytest.mark.parametrize("dtype, rel", [(torch.float16, 1e-2), (torch.bfloat16, 3e-2)])
+def test_backward_half_matches_float32(lidar_map, dtype, rel):
+    x, w, b, g = operands(lidar_map.neighbors.shape[1], 20, 40, seed=5)
+    want_x, want_w = autograd_reference(g, x, w, b, lidar_map)
+    got_x, got_w = wi.implicit_backward(g.to(dtype), x.to(dtype), w.to(dtype), lidar_map.neighbors, True, True)
+    assert got_x.dtype == dtype and got_w.dtype == dtype
+    close(got_x, want_x, rel)
+    close(got_w, want_w, rel)
+
+
+def test_supported_operands():
+    x, w = torch.zeros(5, 4), torch.zeros(27, 4, 6)
+    assert wi.implicit_supported(x, w)
+    assert wi.implicit_supported(x.half(), w.half()) and wi.implicit_supported(x.bfloat16(), w.bfloat16())
+    assert not wi.implicit_supported(x.double(), w.double())  # no float64 kernels
+    assert not wi.implicit_supported(x.half(), w)  # mixed dtypes
+    assert not wi.implicit_supported(torch.zeros(4, 5).T, w)  # not contiguous
+    assert not wi.implicit_supported(x, torch.zeros(27, 6, 4).transpose(1, 2))
