@@ -195,3 +195,32 @@ def test_supported_operands():
     assert not wi.implicit_supported(x.half(), w)  # mixed dtypes
     assert not wi.implicit_supported(torch.zeros(4, 5).T, w)  # not contiguous
     assert not wi.implicit_supported(x, torch.zeros(27, 6, 4).transpose(1, 2))
+
+
+@pytest.mark.parametrize("chunks", [1, 3, 1000])  # 1000: more chunks than row tiles (clamped)
+@pytest.mark.parametrize("channels", [(20, 40), (72, 8)], ids=str)  # 72: two input-channel tiles, the last partial
+@pytest.mark.parametrize("copy_transpose", [False, True])
+def test_weight_grad_chunks_match_autograd(lidar_map, monkeypatch, chunks, channels, copy_transpose):
+    """The Warp weight gradient with its row tiles cut into chunks (float32 partials added by torch), multiplying
+    the gathered tile's transposed view or a copy of it."""
+    monkeypatch.setattr(wi, "WEIGHT_GRAD_COPY_TRANSPOSE", copy_transpose)
+    x, w, b, g = operands(lidar_map.neighbors.shape[1], *channels, seed=6)
+    _, want = autograd_reference(g, x, w, b, lidar_map)
+    got = wi.implicit_weight_grad(g, x, lidar_map.neighbors, chunks=chunks)
+    assert got.dtype == torch.float32 and got.shape == w.shape
+    close(got, want, 1e-5)
+
+
+def test_weight_grad_rows_past_n_add_nothing(lidar_map):
+    """The last row tile's rows past N read index 0 from the table; they must add nothing: with a non-finite row 0,
+    exactly the offsets through which row 0 is a real neighbour get non-finite gradients (as in the reference)."""
+    n = lidar_map.neighbors.shape[1]
+    x, w, b, g = operands(n, 16, 8, seed=7)
+    x[0, 3] = float("inf")
+    assert wi.active_tiles(lidar_map.neighbors)[-1].sum() > 1  # the partial last tile runs several offsets
+    got = wi.implicit_weight_grad(g, x, lidar_map.neighbors, chunks=2)
+    _, want = autograd_reference(g, x, w, b, lidar_map)
+    reads_row_0 = (lidar_map.neighbors == 0).any(1)
+    assert torch.equal(~torch.isfinite(got).all(2).all(1), reads_row_0)
+    assert torch.equal(~torch.isfinite(want).all(2).all(1), reads_row_0)
+    close(got[~reads_row_0], want[~reads_row_0], 1e-5)

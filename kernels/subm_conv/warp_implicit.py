@@ -21,8 +21,7 @@ the forward, whose rows are independent and past-N rows are never stored; the we
 maps them to -1 (zeros).
 """
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
 import functools
 import os
 from typing import Any
@@ -37,6 +36,10 @@ wp = wc.wp
 TILE_M = 64  # output rows a block (the forward) and rows a step (the weight gradient); also the mask's row tile
 BLOCK_THREADS = 128  # CUDA threads a block (the CPU runs a block on one thread)
 WEIGHT_GRAD_BLOCKS = int(os.environ.get("UNILION_SUBM_IMPLICIT_WGRAD_BLOCKS", "1024"))  # CUDA: blocks to aim for
+# CUDA weight gradient: Warp hands cuBLASDx the transposed view of the gathered tile as a 2-byte-aligned (float16)
+# operand (a view's base alignment is not tracked); a copy of it is 16-byte aligned but costs two shared-memory passes
+# (one with bank conflicts). Which is faster is untimed: "1" copies (for A/B timings).
+WEIGHT_GRAD_COPY_TRANSPOSE = os.environ.get("UNILION_SUBM_IMPLICIT_WGRAD_COPY", "0") == "1"
 _DTYPES = {torch.float16: "float16", torch.bfloat16: "bfloat16", torch.float32: "float32"}
 # bfloat16 tile_matmul needs the module without adjoints; none of these kernels is differentiated by Warp anyway
 _OPTIONS = {"enable_backward": False}
@@ -186,14 +189,85 @@ def implicit_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
     return grad_x, grad_w
 
 
+@wp.func
+def row_or_none(index: wp.int32, past: wp.int32) -> wp.int32:
+    """``index`` for a row of the array (``past`` < 0: its lane minus the rows left), else -1 (reads as zeros)."""
+    if past < 0:
+        return index
+    return -1
+
+
+@functools.cache
+def _weight_grad_kernel(scalar_name: str, tm: int, tci: int, tco: int, copy_transpose: bool = False) -> Any:
+    """The weight gradient for operands of Warp type ``scalar_name``: a block per (offset o, chunk c of row tiles,
+    input-channel tile i, output-channel tile j) writes partials[c, o] over (i, j). ``copy_transpose``: multiply a
+    copy of the gathered tile's transpose (``WEIGHT_GRAD_COPY_TRANSPOSE``)."""
+    scalar = getattr(wp, scalar_name)
+
+    @wp.kernel(module="unique", module_options=_OPTIONS)
+    def implicit_weight_grad(features: wp.array2d(dtype=scalar), grad_out: wp.array2d(dtype=scalar),
+                             neighbors: wp.array2d(dtype=wp.int32), mask: wp.array2d(dtype=wp.int32),
+                             chunk_tiles: int, partials: wp.array4d(dtype=wp.float32)):
+        oc, ij = wp.tid()
+        chunks = partials.shape[0]
+        o = oc / chunks
+        c = oc - o * chunks
+        tiles_co = (partials.shape[3] + tco - 1) / tco
+        i = ij / tiles_co
+        j = ij - i * tiles_co
+        n = neighbors.shape[1]
+        lanes = wp.tile_arange(tm, dtype=wp.int32)
+        acc = wp.tile_zeros(shape=(tci, tco), dtype=wp.float32)
+        first = c * chunk_tiles
+        for t in range(first, wp.min(first + chunk_tiles, mask.shape[0])):
+            if mask[t, o] != 0:  # uniform per block
+                row = t * tm
+                # rows past N read index 0 from the table: made -1, so that they add nothing (the rows are summed)
+                idx = wp.tile_map(row_or_none, wp.tile_load(neighbors[o], shape=tm, offset=row),
+                                  wp.tile_map(wp.sub, lanes, n - row))
+                a = wp.tile_load_indexed(features, indices=idx, shape=(tm, tci), offset=(0, i * tci), axis=0)
+                g = wp.tile_load(grad_out, shape=(tm, tco), offset=(row, j * tco))
+                if wp.static(copy_transpose):
+                    wp.tile_matmul(wp.tile_astype(wp.tile_transpose(a), dtype=scalar), g, acc)
+                else:
+                    wp.tile_matmul(wp.tile_transpose(a), g, acc)
+        wp.tile_store(partials[c, o], acc, offset=(i * tci, j * tco))
+
+    return implicit_weight_grad
+
+
+def weight_grad_chunks(like: torch.Tensor, row_tiles: int, blocks_per_chunk: int) -> int:
+    """Chunks of row tiles the weight gradient splits N into: on CUDA enough for about ``WEIGHT_GRAD_BLOCKS`` blocks
+    (an offset's 4 channel tiles alone give 108 blocks for 128 channels, too few for a GPU), one on the CPU (which
+    runs the blocks one after another anyway)."""
+    if like.device.type != "cuda":
+        return 1
+    return max(1, min(row_tiles, -(-WEIGHT_GRAD_BLOCKS // blocks_per_chunk)))
+
+
 def implicit_weight_grad(grad_out: torch.Tensor, features: torch.Tensor, neighbors: torch.Tensor,
-                         mask: torch.Tensor | None = None) -> torch.Tensor:
+                         mask: torch.Tensor | None = None, chunks: int | None = None) -> torch.Tensor:
     """grad weight [K, C_in, C_out] in features' dtype: grad_w[o] = sum_i x[neighbors[o, i]]^T grad_out[i] over the
-    i with a neighbour. TEMPORARY (phase 1): torch gathers and GEMMs per offset, in float32."""
-    num_offsets = neighbors.shape[0]
-    x, g = features.float(), grad_out.float()
-    grad = torch.zeros((num_offsets, x.shape[1], g.shape[1]), dtype=torch.float32, device=features.device)
-    for o in range(num_offsets):
-        rows = (neighbors[o] >= 0).nonzero().squeeze(1)
-        grad[o] = x[neighbors[o, rows].long()].T @ g[rows]
+    i with a neighbour (grad_out [N, C_out], features [N, C_in], one dtype), accumulated in float32; ``mask`` as
+    ``implicit_forward``'s. ``chunks`` (default ``weight_grad_chunks``): the row tiles are cut into this many
+    contiguous chunks, whose float32 partials torch adds (a fixed order: the same sums on every run)."""
+    (n, c_in), c_out, num_offsets = features.shape, grad_out.shape[1], neighbors.shape[0]
+    if n == 0:
+        return torch.zeros((num_offsets, c_in, c_out), dtype=features.dtype, device=features.device)
+    if mask is None:
+        mask = active_tiles(neighbors, TILE_M)
+    tci, tco, threads = weight_grad_tiles(c_in, c_out)
+    channel_tiles = -(-c_in // tci) * -(-c_out // tco)
+    row_tiles = mask.shape[0]
+    if chunks is None:
+        chunks = weight_grad_chunks(features, row_tiles, num_offsets * channel_tiles)
+    chunk_tiles = -(-row_tiles // max(1, min(chunks, row_tiles)))
+    chunks = -(-row_tiles // chunk_tiles)  # none empty
+    partials = torch.empty((chunks, num_offsets, c_in, c_out), dtype=torch.float32, device=features.device)
+    threads = _threads(features, threads)
+    kernel = _weight_grad_kernel(_DTYPES[features.dtype], TILE_M, tci, tco, WEIGHT_GRAD_COPY_TRANSPOSE)
+    warp_runtime.launch(kernel, (num_offsets * chunks, channel_tiles, threads),
+                        [wc.karg(features), wc.karg(grad_out), wc.karg(neighbors), wc.karg(mask), chunk_tiles,
+                         wc.karg(partials)], features, block_dim=threads)
+    grad = partials[0] if chunks == 1 else partials.sum(0)
     return grad.to(features.dtype)
