@@ -113,10 +113,11 @@ def test_gradcheck_float64_gathered_driver(monkeypatch):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 def test_split_weight_grad_values(monkeypatch, device, dtype):
     """The gathered driver's split-K weight gradient (several slices) and feature gradient, in each dtype, against
-    the float32 reference: on CUDA the warp backend takes that driver itself (cuBLAS batched GEMMs), on the CPU it
-    is forced."""
+    the float32 reference: on CUDA the warp backend takes that driver itself (cuBLAS batched GEMMs; half types with
+    its implicit GEMM off), on the CPU it is forced."""
     from unilion.kernels.subm_conv import warp as warp_backend
 
+    monkeypatch.setattr(warp_backend, "IMPLICIT_HALF", False)
     if device.type == "cpu":
         def backward(grad_out, features, weight, rulebook, need_features, need_weight):
             return reference.gathered_backward(grad_out, features, weight, rulebook, need_features, need_weight,

@@ -224,3 +224,55 @@ def test_weight_grad_rows_past_n_add_nothing(lidar_map):
     assert torch.equal(~torch.isfinite(got).all(2).all(1), reads_row_0)
     assert torch.equal(~torch.isfinite(want).all(2).all(1), reads_row_0)
     close(got[~reads_row_0], want[~reads_row_0], 1e-5)
+
+
+# The Warp backend's dispatch ----------------------------------------------------------------------------------
+
+
+def test_uses_implicit_conditions(monkeypatch):
+    """Half dtypes on an implicit device type with the flag on and supported operands; nothing else."""
+    from unilion.kernels.subm_conv import warp as warp_backend
+
+    x, w = torch.zeros(5, 4, dtype=torch.float16), torch.zeros(27, 4, 6, dtype=torch.float16)
+    assert warp_backend.IMPLICIT_DEVICES == {"cuda"} and not warp_backend.uses_implicit(x, w)  # the CPU keeps its driver
+    monkeypatch.setattr(warp_backend, "IMPLICIT_DEVICES", {"cpu"})
+    monkeypatch.setattr(warp_backend, "IMPLICIT_HALF", True)
+    assert warp_backend.uses_implicit(x, w) and warp_backend.uses_implicit(x.bfloat16(), w.bfloat16())
+    assert not warp_backend.uses_implicit(x.float(), w.float())  # float32 keeps the gathered driver
+    assert not warp_backend.uses_implicit(x.double(), w.double())
+    assert not warp_backend.uses_implicit(torch.zeros(4, 5, dtype=torch.float16).T, w)  # not supported
+    monkeypatch.setattr(warp_backend, "IMPLICIT_HALF", False)
+    assert not warp_backend.uses_implicit(x, w)
+
+
+@pytest.mark.parametrize("flag", [True, False])
+def test_warp_backend_dispatches_to_implicit(monkeypatch, flag):
+    """With the CPU made an implicit device, the warp backend's forward and backward run the implicit kernels for
+    float16 (flag on) with the mask built once per kernel map, and give the reference's results; with the flag off
+    they never run."""
+    from unilion.kernels.subm_conv import warp as warp_backend
+
+    monkeypatch.setattr(warp_backend, "IMPLICIT_DEVICES", {"cpu"})
+    monkeypatch.setattr(warp_backend, "IMPLICIT_HALF", flag)
+    calls = {"implicit_forward": 0, "implicit_backward": 0, "active_tiles": 0}
+    for name in calls:
+        def spy(*args, _name=name, _original=getattr(wi, name)):
+            calls[_name] += 1
+            return _original(*args)
+
+        monkeypatch.setattr(wi, name, spy)
+    coords, shape = case("lidar")
+    kmap = sc.build_kernel_map(coords, shape, backend="warp")
+    x, w, b, g = operands(coords.shape[0], 16, 8, seed=8)
+    xh, wh, bh, gh = (t.half() for t in (x, w, b, g))
+    for _ in range(2):
+        xx, ww = xh.clone().requires_grad_(), wh.reshape(3, 3, 3, 16, 8).clone().requires_grad_()
+        out = sc.subm_conv3d(xx, kmap, ww, bh, backend="warp")
+        out.backward(gh)
+        assert out.dtype == xx.grad.dtype == ww.grad.dtype == torch.float16
+    want = (4, 2, 1) if flag else (0, 0, 0)  # a backward's feature gradient is a forward too
+    assert (calls["implicit_forward"], calls["implicit_backward"], calls["active_tiles"]) == want
+    want_x, want_w = autograd_reference(gh.float(), xh.float(), wh.float(), bh.float(), kmap.rulebook)
+    close(out, reference.forward(xh.float(), wh.float(), bh.float(), kmap.rulebook), 2e-3)
+    close(xx.grad, want_x, 1e-2)
+    close(ww.grad.reshape(27, 16, 8), want_w, 1e-2)

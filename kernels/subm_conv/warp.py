@@ -7,14 +7,17 @@ output n through offset o is also the pair (input n, output i) of the mirror off
 by the same thread (no two threads write one entry when coords are unique). On the CPU the lookups are
 split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
-Convolution: ``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and
-sum each output's pair rows of the per-offset GEMMs (deterministic, no atomics). On the CPU, where Warp runs
-kernels on one thread, unvectorised across rows (3-4x slower than torch's row copies measured on 1e5 x 128
-rows), the tiled CPU driver runs on torch's gathers, GEMMs and sparse sums.
+Convolution: float16 / bfloat16 on CUDA by the implicit GEMM of ``warp_implicit`` (one Warp tile kernel a pass,
+reading the neighbour table directly; ``uses_implicit``, ``UNILION_SUBM_IMPLICIT=0`` turns it off); everything else
+by ``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and sum each output's
+pair rows of the per-offset GEMMs (deterministic, no atomics). On the CPU, where Warp runs kernels on one thread,
+unvectorised across rows (3-4x slower than torch's row copies measured on 1e5 x 128 rows), the tiled CPU driver
+runs on torch's gathers, GEMMs and sparse sums.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -24,7 +27,7 @@ import torch
 from unilion.kernels import warp_common as wc
 from unilion.kernels import warp_runtime
 from unilion.kernels.hash_unique.warp import table_capacity
-from unilion.kernels.subm_conv import reference
+from unilion.kernels.subm_conv import reference, warp_implicit
 from unilion.kernels.subm_conv.reference import Int3
 
 wp = wc.wp
@@ -451,4 +454,44 @@ def _cuda_rows(features: torch.Tensor) -> reference.RowKernels:
     return warp_gather, warp_sum_pairs, warp_pad_rows, warp_gather_pairs
 
 
-forward, backward = reference.driver_functions(_cuda_rows, warp_plan_arrays)
+driver_forward, driver_backward = reference.driver_functions(_cuda_rows, warp_plan_arrays)
+
+# The implicit GEMM (``warp_implicit``) for float16 / bfloat16 features on CUDA; "0" keeps the gathered driver (for
+# A/B timings). Float32 stays on the gathered driver (cuBLAS float32 / TF32 GEMMs), the CPU on the tiled one.
+IMPLICIT_HALF = os.environ.get("UNILION_SUBM_IMPLICIT", "1") != "0"
+IMPLICIT_DEVICES = {"cuda"}  # device types that take it (tests add "cpu", where Warp runs the tile kernels too)
+_IMPLICIT_DTYPES = (torch.float16, torch.bfloat16)
+
+
+def uses_implicit(features: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether ``forward`` / ``backward`` run the implicit GEMM for these features [N, C_in] and weight [K, C_in,
+    C_out]: ``IMPLICIT_HALF`` on, a device type of ``IMPLICIT_DEVICES``, a half dtype, ``implicit_supported``."""
+    return (IMPLICIT_HALF and features.device.type in IMPLICIT_DEVICES and features.dtype in _IMPLICIT_DTYPES
+            and warp_implicit.implicit_supported(features, weight))
+
+
+def implicit_mask(rulebook: reference.Rulebook) -> torch.Tensor:
+    """``warp_implicit.active_tiles`` of the rulebook's table, built once and cached with it (every layer over the
+    same voxels, forward and backward, reads the same mask)."""
+    key = ("implicit_mask", warp_implicit.TILE_M)
+    mask = rulebook.cache.get(key)
+    if mask is None:
+        mask = rulebook.cache[key] = warp_implicit.active_tiles(rulebook.neighbors, warp_implicit.TILE_M)
+    return mask
+
+
+def forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: reference.Rulebook
+            ) -> torch.Tensor:
+    """``reference.forward``: the implicit GEMM where ``uses_implicit``, else the drivers."""
+    if uses_implicit(features, weight):
+        return warp_implicit.implicit_forward(features, weight, bias, rulebook.neighbors, implicit_mask(rulebook))
+    return driver_forward(features, weight, bias, rulebook)
+
+
+def backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, rulebook: reference.Rulebook,
+             need_features: bool, need_weight: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``reference.backward``: the implicit GEMM where ``uses_implicit``, else the drivers."""
+    if uses_implicit(features, weight):  # grad_out: contiguous, in features' dtype (the autograd Function's)
+        return warp_implicit.implicit_backward(grad_out, features, weight, rulebook.neighbors, need_features,
+                                               need_weight, implicit_mask(rulebook))
+    return driver_backward(grad_out, features, weight, rulebook, need_features, need_weight)
