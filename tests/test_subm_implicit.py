@@ -92,7 +92,9 @@ def test_active_tiles_match_torch(name, tile_rows):
 
 
 @pytest.mark.parametrize("name", ["empty", "one", "random", "lidar"])
-@pytest.mark.parametrize("channels", [(20, 40), (16, 8)], ids=str)  # not multiples of any tile; C_in != C_out
+# not multiples of any tile, C_in != C_out; (72, 136): two GEMM steps over C_in and two output-channel tiles, the
+# last of each partial
+@pytest.mark.parametrize("channels", [(20, 40), (16, 8), (72, 136)], ids=str)
 @pytest.mark.parametrize("with_bias", [True, False])
 def test_forward_float32_matches_reference(name, channels, with_bias):
     coords, shape = case(name)
@@ -162,10 +164,11 @@ def autograd_reference(grad_out, x, w, b, rulebook):
 
 @pytest.mark.parametrize("name", ["empty", "one", "random", "lidar"])
 @pytest.mark.parametrize("need", [(True, True), (True, False), (False, True)], ids=str)
-def test_backward_float32_matches_autograd(name, need):
+@pytest.mark.parametrize("channels", [(20, 40), (72, 136)], ids=str)
+def test_backward_float32_matches_autograd(name, need, channels):
     coords, shape = case(name)
     rulebook = sc.build_kernel_map(coords, shape).rulebook
-    x, w, b, g = operands(coords.shape[0], 20, 40, seed=3)
+    x, w, b, g = operands(coords.shape[0], *channels, seed=3)
     want_x, want_w = autograd_reference(g, x, w, b, rulebook)
     got_x, got_w = wi.implicit_backward(g, x, w, rulebook.neighbors, *need)
     assert (got_x is None) != need[0] and (got_w is None) != need[1]
