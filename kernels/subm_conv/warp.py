@@ -8,8 +8,9 @@ by the same thread (no two threads write one entry when coords are unique). On t
 split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
 Convolution: float16 / bfloat16 on CUDA by the implicit GEMM of ``warp_implicit`` (one Warp tile kernel a pass,
-reading the neighbour table directly; ``uses_implicit``, ``UNILION_SUBM_IMPLICIT=0`` turns it off); everything else
-by ``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and sum each output's
+reading the neighbour table directly; ``uses_implicit``; ``UNILION_SUBM_IMPLICIT=0`` turns it off,
+``UNILION_SUBM_IMPLICIT_ORDER=1`` sorts its rows by neighbour pattern); everything else by
+``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and sum each output's
 pair rows of the per-offset GEMMs (deterministic, no atomics). On the CPU, where Warp runs kernels on one thread,
 unvectorised across rows (3-4x slower than torch's row copies measured on 1e5 x 128 rows), the tiled CPU driver
 runs on torch's gathers, GEMMs and sparse sums.
@@ -459,6 +460,9 @@ driver_forward, driver_backward = reference.driver_functions(_cuda_rows, warp_pl
 # The implicit GEMM (``warp_implicit``) for float16 / bfloat16 features on CUDA; "0" keeps the gathered driver (for
 # A/B timings). Float32 stays on the gathered driver (cuBLAS float32 / TF32 GEMMs), the CPU on the tiled one.
 IMPLICIT_HALF = os.environ.get("UNILION_SUBM_IMPLICIT", "1") != "0"
+# "1": the implicit GEMM walks the rows sorted by neighbour pattern (``warp_implicit.schedule``: fewer GEMM rows, rows
+# stored scattered; untimed, hence off by default)
+IMPLICIT_ORDERED = os.environ.get("UNILION_SUBM_IMPLICIT_ORDER", "0") == "1"
 IMPLICIT_DEVICES = {"cuda"}  # device types that take it (tests add "cpu", where Warp runs the tile kernels too)
 _IMPLICIT_DTYPES = (torch.float16, torch.bfloat16)
 
@@ -470,21 +474,21 @@ def uses_implicit(features: torch.Tensor, weight: torch.Tensor) -> bool:
             and warp_implicit.implicit_supported(features, weight))
 
 
-def implicit_mask(rulebook: reference.Rulebook) -> torch.Tensor:
-    """``warp_implicit.active_tiles`` of the rulebook's table, built once and cached with it (every layer over the
-    same voxels, forward and backward, reads the same mask)."""
-    key = ("implicit_mask", warp_implicit.TILE_M)
-    mask = rulebook.cache.get(key)
-    if mask is None:
-        mask = rulebook.cache[key] = warp_implicit.active_tiles(rulebook.neighbors, warp_implicit.TILE_M)
-    return mask
+def implicit_schedule(rulebook: reference.Rulebook) -> warp_implicit.Schedule:
+    """``warp_implicit.schedule`` of the rulebook's table (rows ordered as ``IMPLICIT_ORDERED`` says), built once and
+    cached with it: every layer over the same voxels, forward and backward, walks the same schedule."""
+    key = ("implicit_schedule", warp_implicit.TILE_M, IMPLICIT_ORDERED)
+    plan = rulebook.cache.get(key)
+    if plan is None:
+        plan = rulebook.cache[key] = warp_implicit.schedule(rulebook.neighbors, IMPLICIT_ORDERED)
+    return plan
 
 
 def forward(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rulebook: reference.Rulebook
             ) -> torch.Tensor:
     """``reference.forward``: the implicit GEMM where ``uses_implicit``, else the drivers."""
     if uses_implicit(features, weight):
-        return warp_implicit.implicit_forward(features, weight, bias, rulebook.neighbors, implicit_mask(rulebook))
+        return warp_implicit.implicit_forward(features, weight, bias, rulebook.neighbors, implicit_schedule(rulebook))
     return driver_forward(features, weight, bias, rulebook)
 
 
@@ -493,5 +497,5 @@ def backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tenso
     """``reference.backward``: the implicit GEMM where ``uses_implicit``, else the drivers."""
     if uses_implicit(features, weight):  # grad_out: contiguous, in features' dtype (the autograd Function's)
         return warp_implicit.implicit_backward(grad_out, features, weight, rulebook.neighbors, need_features,
-                                               need_weight, implicit_mask(rulebook))
+                                               need_weight, implicit_schedule(rulebook))
     return driver_backward(grad_out, features, weight, rulebook, need_features, need_weight)
