@@ -458,7 +458,7 @@ def _cuda_rows(features: torch.Tensor) -> reference.RowKernels:
 driver_forward, driver_backward = reference.driver_functions(_cuda_rows, warp_plan_arrays)
 
 # The implicit GEMM (``warp_implicit``) for float16 / bfloat16 features on CUDA; "0" keeps the gathered driver (for
-# A/B timings). Float32 stays on the gathered driver (cuBLAS float32 / TF32 GEMMs), the CPU on the tiled one.
+# A/B timings). Float32 stays on the gathered driver (cuBLAS float32 GEMMs), the CPU on the tiled one.
 IMPLICIT_HALF = os.environ.get("UNILION_SUBM_IMPLICIT", "1") != "0"
 # "1": the implicit GEMM walks the rows sorted by neighbour pattern (``warp_implicit.schedule``: fewer GEMM rows, rows
 # stored scattered; untimed, hence off by default)
