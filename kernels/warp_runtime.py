@@ -132,8 +132,21 @@ def flat_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     where None; a vector type takes its length in scalars an element), built without a torch view: what
     ``kernel_array(tensor.reshape(-1, length), dtype)`` gives, for less host time. ValueError where ``tensor`` is not
     contiguous; TypeError where the scalar sizes differ."""
-    _, inner, warp_dtype = _element_layout(tensor.dtype, dtype)
-    return reinterpreted_array(tensor, (tensor.numel() // math.prod(inner),), warp_dtype)
+    element_bytes, scalars, warp_dtype = _flat_layout(tensor.dtype, dtype)
+    count, rest = divmod(tensor.numel(), scalars)
+    if rest or not tensor.is_contiguous():
+        raise ValueError(f"tensor: {tuple(tensor.shape)} {tensor.dtype} (contiguous: {tensor.is_contiguous()}) is "
+                         f"not a whole number of {scalars}-scalar elements")
+    return _descriptor(tensor, (count,), [element_bytes], warp_dtype)
+
+
+@functools.cache
+def _flat_layout(torch_dtype: torch.dtype, dtype: Any) -> tuple[int, int, Any]:
+    """(bytes of one element, scalars an element takes, the Warp dtype) of ``flat_array``'s elements: cached, for
+    the host time of every launch's arrays."""
+    size, inner, warp_dtype = _element_layout(torch_dtype, dtype)
+    scalars = math.prod(inner)
+    return size * scalars, scalars, warp_dtype
 
 
 def span_array(tensor: torch.Tensor) -> Any:
