@@ -23,6 +23,7 @@ tensor, so every backend gets the same numbers; the layouts of the rows are docu
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -51,9 +52,15 @@ def pixel_steps(height: int, width: int, stride: int) -> tuple[float, float]:
     return step(height), step(width)
 
 
-def num_depth_bins(depth_bins: tuple[float, float, float]) -> int:
+def num_depth_bins(depth_bins: Sequence[float]) -> int:
     """D of ``arange(start, stop, step)`` (BEVDet's ``grid_config['depth']``)."""
     start, stop, step = depth_bins
+    return _arange_length(float(start), float(stop), float(step))
+
+
+@functools.lru_cache(maxsize=64)
+def _arange_length(start: float, stop: float, step: float) -> int:
+    """Cached: a tensor a call otherwise, on every lift."""
     return len(torch.arange(start, stop, step, dtype=torch.float64))
 
 

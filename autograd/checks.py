@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -50,7 +51,7 @@ def int_tuple(name: str, value: object, length: int, *, minimum: int = 1) -> tup
     """A tuple of ``length`` Python ints, each ``>= minimum``."""
     if isinstance(value, torch.Tensor):
         value = value.tolist()
-    if not isinstance(value, Sequence) or isinstance(value, (str, bytes)) or len(value) != length:
+    if not _is_sequence(value) or len(value) != length:
         raise ValueError(f"{name}: expected a sequence of {length} integers, got {value!r}")
     out = []
     for v in value:
@@ -62,18 +63,23 @@ def int_tuple(name: str, value: object, length: int, *, minimum: int = 1) -> tup
     return tuple(out)
 
 
+def _is_sequence(value: object) -> bool:
+    """A sequence, not a string: tuples and lists first (the ABC check costs a microsecond on every op's call)."""
+    return isinstance(value, (tuple, list)) or (isinstance(value, Sequence) and not isinstance(value, (str, bytes)))
+
+
 def float_tuple(name: str, value: object, length: int, *, positive: bool = False) -> tuple[float, ...]:
     """A tuple of ``length`` finite Python floats (strictly positive if asked)."""
     if isinstance(value, torch.Tensor):
         value = value.tolist()
-    if not isinstance(value, Sequence) or isinstance(value, (str, bytes)) or len(value) != length:
+    if not _is_sequence(value) or len(value) != length:
         raise ValueError(f"{name}: expected a sequence of {length} numbers, got {value!r}")
     out = []
     for v in value:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise TypeError(f"{name}: expected numbers, got {value!r}")
         v = float(v)
-        if v != v or v in (float("inf"), float("-inf")):
+        if not math.isfinite(v):
             raise ValueError(f"{name}: entries must be finite, got {value!r}")
         if positive and v <= 0:
             raise ValueError(f"{name}: entries must be > 0, got {value!r}")
