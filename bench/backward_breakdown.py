@@ -37,6 +37,7 @@ import torch
 
 import bench_camera_lift as lift_bench
 import bench_selective_scan as scan_bench
+import host_stamps
 from unilion.autograd.selective_scan import selective_scan_fn
 
 SLEEP_CYCLES = 10_000_000  # about 5 ms at the H100's 1.98 GHz
@@ -88,33 +89,11 @@ def lift_calls(device: str, batch: int = 1) -> dict[str, Callable[[], object]]:
     }
 
 
-class _Stamped:
-    """Within the block, ``fn_cls.backward`` records (entry, exit) ``perf_counter`` times in ``stamps``."""
-
-    def __init__(self, fn_cls: type) -> None:
-        self.fn_cls, self.stamps = fn_cls, []
-
-    def __enter__(self) -> list[tuple[float, float]]:
-        self.original = self.fn_cls.__dict__["backward"]
-        inner = self.original.__func__
-
-        def backward(ctx, *grads):
-            entry = time.perf_counter()
-            result = inner(ctx, *grads)
-            self.stamps.append((entry, time.perf_counter()))
-            return result
-
-        self.fn_cls.backward = staticmethod(backward)
-        return self.stamps
-
-    def __exit__(self, *exc: object) -> None:
-        self.fn_cls.backward = self.original
-
-
 def stamps(call: Callable[[], object], fn_cls: type, repeat: int, label: str, device: str) -> None:
     """Median ms of the engine's start, the backward and the engine's finish of ``call`` (an autograd.grad)."""
     parts: list[tuple[float, float, float]] = []
-    with _Stamped(fn_cls) as seen:
+    with host_stamps.timed({"backward": (fn_cls, "backward")}) as times:
+        seen = times["backward"]
         for _ in range(repeat + 2):
             if device == "cuda":
                 torch.cuda.synchronize()

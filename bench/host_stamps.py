@@ -30,9 +30,10 @@ Target = tuple[object, str]  # (owner, attribute name)
 
 
 @contextlib.contextmanager
-def timed(targets: dict[str, Target]) -> Iterator[dict[str, list[float]]]:
-    """Within the block, each ``owner.name`` records its inclusive seconds a call into ``times[label]``."""
-    times: dict[str, list[float]] = {label: [] for label in targets}
+def timed(targets: dict[str, Target]) -> Iterator[dict[str, list[tuple[float, float]]]]:
+    """Within the block, each ``owner.name`` records the ``perf_counter`` (entry, exit) of every call into
+    ``times[label]``."""
+    times: dict[str, list[tuple[float, float]]] = {label: [] for label in targets}
     originals = []
     for label, (owner, name) in targets.items():
         original = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
@@ -43,7 +44,7 @@ def timed(targets: dict[str, Target]) -> Iterator[dict[str, list[float]]]:
             try:
                 return _inner(*args, **kwargs)
             finally:
-                times[_label].append(time.perf_counter() - t0)
+                times[_label].append((t0, time.perf_counter()))
 
         setattr(owner, name, staticmethod(wrapper) if isinstance(original, staticmethod) else wrapper)
         originals.append((owner, name, original))
@@ -68,7 +69,8 @@ def run(label: str, call: Callable[[], object], targets: dict[str, Target], repe
             walls.append(time.perf_counter() - t0)
     wall = statistics.median(walls) * 1e3
     print(f"== {label}: wall {wall:.3f} ms (median of {repeat}, synchronised)")
-    for name, seconds in times.items():
+    for name, calls in times.items():
+        seconds = [exit_ - entry for entry, exit_ in calls]
         if not seconds:
             print(f"   {name:<44} not called")
             continue

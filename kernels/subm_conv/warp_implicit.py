@@ -37,6 +37,7 @@ import torch
 
 from unilion.kernels import warp_common as wc
 from unilion.kernels import warp_runtime
+from unilion.kernels.subm_conv.reference import transposed_weight
 
 wp = wc.wp
 
@@ -246,7 +247,7 @@ def implicit_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: to
     grad_x = grad_w = None
     if need_features:
         # offset o of the transposed problem: the mirror offset's weight, transposed (see the module docstring)
-        grad_x = implicit_forward(grad_out, weight.flip(0).transpose(1, 2).contiguous(), None, neighbors, plan)
+        grad_x = implicit_forward(grad_out, transposed_weight(weight), None, neighbors, plan)
     if need_weight:
         grad_w = implicit_weight_grad(grad_out, features, neighbors, plan)
     return grad_x, grad_w
