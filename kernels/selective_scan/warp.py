@@ -1082,12 +1082,9 @@ def _partials_fit(u: torch.Tensor, B: torch.Tensor, split: int) -> bool:
     return _warp_slices(u, B, split) * u.shape[0] * B.shape[1] * u.shape[2] * B.shape[2] < 2 ** 31
 
 
-def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
-            D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, plan: Plan
-            ) -> tuple[Any, list[int], list[Any], tuple[torch.Tensor, torch.Tensor]]:
-    """Kernels, size/flag arguments and input arrays shared by the forward and backward launches, and B, C
-    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays)."""
+def _schedule(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, z: torch.Tensor | None, delta_softplus: bool,
+              plan: Plan) -> tuple[Any, list[int]]:
+    """The kernels of a call and their size/flag arguments (what ``_common`` starts with)."""
     batch, dim, length = u.shape
     groups = B.shape[1]
     cuda = u.device.type == "cuda"
@@ -1101,10 +1098,24 @@ def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
                   plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0)
-    zeros = u.new_zeros(dim) if D is None or delta_bias is None else None  # a launch saved when both are given
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
-    sizes = [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
-    bt, ct = (_aligned(x.transpose(-1, -2).contiguous()) for x in (B, C))
+    return ks, [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
+
+
+def _transposed_rows(x: torch.Tensor) -> torch.Tensor:
+    """B or C (batch, groups, N, L) as contiguous, 16-byte aligned (batch, groups, L, N) rows."""
+    return _aligned(x.transpose(-1, -2).contiguous())
+
+
+def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
+            D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
+            delta_softplus: bool, plan: Plan
+            ) -> tuple[Any, list[int], list[Any], tuple[torch.Tensor, torch.Tensor]]:
+    """Kernels, size/flag arguments and input arrays shared by the forward and backward launches, and B, C
+    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays)."""
+    ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
+    zeros = u.new_zeros(u.shape[1]) if D is None or delta_bias is None else None  # a launch saved when both given
+    bt, ct = _transposed_rows(B), _transposed_rows(C)
     arrays = [_span(u), _span(delta), _rows(A, ks.vec), _rows(bt, ks.vec), _rows(ct, ks.vec),
               _flat(zeros if D is None else D), _span(u if z is None else z),
               _flat(zeros if delta_bias is None else delta_bias)]
@@ -1189,23 +1200,30 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     if saved is None:
         saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
     nchunks = plan.chunks(length)
-    ks, sizes, arrays, (bt, ct) = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
-    du = empty_like_layout(u)
-    ddelta = empty_like_layout(delta)
-    dz = empty_like_layout(z) if z is not None else u
-    strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
-                                 DZ: dz if z is not None else None})
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
     if parallel_launch:
+        # the first launch (chunk_carries) goes out after only what it takes: the GPU idles until then
+        ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
+        ct = _transposed_rows(C)
+        zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
+        du, ddelta = empty_like_layout(u), empty_like_layout(delta)
+        dz = empty_like_layout(z) if z is not None else u
+        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
+                                     DZ: dz if z is not None else None})
         local = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         dout = _span(grad_out)
+        delta_span, z_span = _span(delta), _span(u if z is None else z)
+        a_rows, ct_rows = _rows(A, ks.vec), _rows(ct, ks.vec)
+        bias_flat = _flat(zeros if delta_bias is None else delta_bias)
         warp_runtime.launch(ks.chunk_carries, channels * nchunks,
-                            [*sizes, arrays[1], arrays[2], arrays[4], arrays[6], arrays[7], dout,
-                             _rows(local, ks.vec), _flat(dt_sums), strides], like=u)
-        # the host work below runs while chunk_carries does (the CUDA backward's first launch goes out first);
-        # only the arrays the chunk-parallel kernels take are built
+                            [*sizes, delta_span, a_rows, ct_rows, z_span, bias_flat, dout, _rows(local, ks.vec),
+                             _flat(dt_sums), strides], like=u)
+        # the host work below runs while chunk_carries does; only the arrays the chunk-parallel kernels take
+        bt = _transposed_rows(B)
+        arrays = [_span(u), delta_span, a_rows, _rows(bt, ks.vec), ct_rows, _flat(zeros if D is None else D),
+                  z_span, bias_flat]
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, nchunks, True)
         spans = [_span(du), _span(ddelta), _span(dz)]
         sums = [_flat(dBt), _flat(dCt), _flat(dD_rows), _flat(dbias_rows)]
@@ -1230,6 +1248,11 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
             if ks.partials:
                 dBt, dCt = dBt.sum(0), dCt.sum(0)
     else:
+        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+        du, ddelta = empty_like_layout(u), empty_like_layout(delta)
+        dz = empty_like_layout(z) if z is not None else u
+        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
+                                     DZ: dz if z is not None else None})
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, 1, False)
         outputs = [_span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _flat(dBt),
                    _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)]
