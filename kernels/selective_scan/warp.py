@@ -1150,20 +1150,29 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     plan = plan or Plan.for_device(u.device)
     u, delta, z = (_per_step(t, plan) for t in (u, delta, z))
     nchunks = plan.chunks(length)
-    ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
     out = empty_like_layout(u)
     strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
-    last = u.new_zeros(batch, dim, n)
     channels = batch * dim
     if plan.parallel and channels * nchunks > 0:
+        # the first launch (chunk_ends) goes out after only what it takes: the GPU idles until then
+        ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
+        zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
+        bt = _transposed_rows(B)
+        head = [_span(u), _span(delta), _rows(A, ks.vec), _rows(bt, ks.vec)]
+        bias_flat = _flat(zeros if delta_bias is None else delta_bias)
         ends = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         warp_runtime.launch(ks.chunk_ends, channels * nchunks,
-                            [*sizes, *arrays[:4], arrays[7], _rows(ends, ks.vec), _flat(dt_sums), strides], like=u)
+                            [*sizes, *head, bias_flat, _rows(ends, ks.vec), _flat(dt_sums), strides], like=u)
+        arrays = [*head, _rows(_transposed_rows(C), ks.vec), _flat(zeros if D is None else D),
+                  _span(u if z is None else z), bias_flat]
+        last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, 0, 1, *arrays, _span(out), _rows(last, ks.vec), _rows(states, ks.vec), strides], u)
     else:
+        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+        last = u.new_zeros(batch, dim, n)
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
         _launch(ks.forward, channels, dim // B.shape[1],
                 [*sizes, int(save_for_backward), 0, *arrays, _span(out), _rows(last, ks.vec),
