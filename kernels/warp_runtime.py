@@ -102,7 +102,16 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
 def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list[int], warp_dtype: Any) -> Any:
     """Warp's array descriptor of ``shape`` / ``byte_strides`` from ``tensor``'s first element, holding ``tensor``
     (kept alive as long as the descriptor)."""
-    descriptor = _descriptor_type()(tensor.data_ptr(), 0, len(shape), shape, byte_strides)
+    kind = _descriptor_type()
+    descriptor = kind.__new__(kind)  # zero-filled (grad 0, flags 0); field by field: 0.6 us less than __init__
+    descriptor.data = tensor.data_ptr()
+    descriptor.ndim = ndim = len(shape)
+    if ndim == 1:
+        descriptor.shape[0], descriptor.strides[0] = shape[0], byte_strides[0]
+    else:
+        extents, steps = descriptor.shape, descriptor.strides
+        for i in range(ndim):
+            extents[i], steps[i] = shape[i], byte_strides[i]
     descriptor._tensor = tensor
     # the (Warp dtype, rank) it stands for: what ``concrete`` resolves a generic kernel by
     descriptor._wp_type = (warp_dtype, len(shape))
