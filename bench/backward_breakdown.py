@@ -2,8 +2,10 @@
 
     python bench/backward_breakdown.py --device cuda [--ops scan lift] [--repeat 9]
 
-The same gradients are computed three ways:
+The same gradients are computed four ways:
 - through ``torch.autograd.grad`` (on CUDA the engine runs the Function's backward on its device thread);
+- the same under ``torch.autograd.set_multithreading_enabled(False)``: the engine runs every node on the calling
+  thread, so the difference to the row above is the device thread's hand-off and hand-back;
 - through the Function node's own ``apply`` on this thread (no engine);
 - through the Warp backend's backward alone (no Function, no engine).
 
@@ -53,6 +55,14 @@ def function_node(output: torch.Tensor, name: str) -> object:
     return node
 
 
+def on_calling_thread(call: Callable[[], object]) -> Callable[[], object]:
+    """``call`` with the autograd engine on the calling thread (no device worker thread)."""
+    def run() -> object:
+        with torch.autograd.set_multithreading_enabled(False):
+            return call()
+    return run
+
+
 def scan_calls(device: str, shape: list[int]) -> dict[str, Callable[[], object]]:
     from unilion.kernels.selective_scan import warp as warp_scan
 
@@ -66,6 +76,7 @@ def scan_calls(device: str, shape: list[int]) -> dict[str, Callable[[], object]]
     saved = warp_scan.forward(*args, True)[2]
     return {
         "scan autograd.grad": lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True),
+        "scan grad, caller thr": on_calling_thread(lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True)),
         "scan node.apply": lambda: node.apply(grad, None),
         "scan warp backward": lambda: warp_scan.backward(grad, None, *args, saved),
     }
@@ -83,6 +94,7 @@ def lift_calls(device: str, batch: int = 1) -> dict[str, Callable[[], object]]:
     rows, inverse, bins_kept, weights = (t.detach() for t in node.saved_tensors)
     return {
         "lift autograd.grad": lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True),
+        "lift grad, caller thr": on_calling_thread(lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True)),
         "lift node.apply": lambda: node.apply(grad, None),
         "lift warp backward": lambda: warp_lift.lift_backward(grad, rows, inverse, bins_kept, weights,
                                                               node.probs_shape, node.grid, True, True),
@@ -165,7 +177,8 @@ def main() -> None:
             calls = make()
             measure(calls, args.device, args.repeat)
             if args.stamps:
-                stamps(calls[f"{op} autograd.grad"], fn_cls, args.repeat, f"{op} autograd.grad", args.device)
+                for name in (f"{op} autograd.grad", f"{op} grad, caller thr"):
+                    stamps(calls[name], fn_cls, args.repeat, name, args.device)
 
 
 if __name__ == "__main__":

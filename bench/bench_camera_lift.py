@@ -111,7 +111,8 @@ def measure(backend: str, batch: int, args: argparse.Namespace) -> dict:
 
     def fwd_bwd() -> None:
         out = lift(p_leaf, f_leaf)
-        torch.autograd.grad(out.features, (p_leaf, f_leaf), grad)
+        with torch.autograd.set_multithreading_enabled(not args.backward_on_caller):
+            torch.autograd.grad(out.features, (p_leaf, f_leaf), grad)
 
     def depth_map() -> None:
         project_points_to_cameras(points, batch_idx, cams["cam2ego"], cams["intrinsics"], cams["img_aug_rot"],
@@ -140,6 +141,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (also the Warp CPU shards; Taichi's CPU backend uses every core)")
+    parser.add_argument("--backward-on-caller", action="store_true",
+                        help="run the autograd engine on the calling thread (set_multithreading_enabled(False)), "
+                             "not on its CUDA device thread")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.threads:
@@ -151,10 +155,12 @@ def main() -> None:
     height, width = IMAGE[0] // STRIDE, IMAGE[1] // STRIDE
     print(f"camera_lift {args.device} cams={len(CAMERA_YAWS)} features={height}x{width} D={args.bins} "
           f"C={args.channels} K={args.k} float32; torch threads={torch.get_num_threads()}; "
-          f"{args.rounds} rounds x {args.repeat} repeats")
+          f"{args.rounds} rounds x {args.repeat} repeats"
+          f"{'; autograd engine on the calling thread' if args.backward_on_caller else ''}")
     print(f"{'backend':<10} {'batch':>5} {'voxels':>8} " + " ".join(f"{p + ' ms (median / min)':>26}" for p in PHASES))
     passthrough = ["--threads", str(torch.get_num_threads()), "--device", args.device, "--channels", str(args.channels), "--bins", str(args.bins),
-                   "--k", str(args.k), "--repeat", str(args.repeat), "--warmup", str(args.warmup)]
+                   "--k", str(args.k), "--repeat", str(args.repeat), "--warmup", str(args.warmup),
+                   *(["--backward-on-caller"] if args.backward_on_caller else [])]
     for batch in args.batch:
         results: dict[str, dict] = {b: {"voxels": 0, "times": [[], [], []]} for b in args.backends}
         for _ in range(args.rounds):

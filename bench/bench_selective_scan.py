@@ -69,9 +69,11 @@ def time_ms(fn: Callable[[], None], device: str) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"
-          ) -> dict[str, Callable[[], None]]:
-    """The timed calls of one backend: forward (no grad), forward + backward, backward alone."""
+def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous",
+          engine_threads: bool = True) -> dict[str, Callable[[], None]]:
+    """The timed calls of one backend: forward (no grad), forward + backward, backward alone. ``engine_threads``
+    False: the backward under ``set_multithreading_enabled(False)`` (the engine on the calling thread, no hand-off
+    to its CUDA device thread)."""
     batch, dim, length, n = shape
     plain = make_inputs(batch, dim, length, n, device, dtype, False, layout)
     leaves = make_inputs(batch, dim, length, n, device, dtype, True, layout)
@@ -84,10 +86,12 @@ def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype, layou
 
     def fwd_bwd() -> None:
         out = selective_scan_fn(*leaves, delta_softplus=True, backend=backend)
-        torch.autograd.grad(out, leaves, grad)
+        with torch.autograd.set_multithreading_enabled(engine_threads):
+            torch.autograd.grad(out, leaves, grad)
 
     def bwd() -> None:
-        torch.autograd.grad(kept, leaves, grad, retain_graph=True)
+        with torch.autograd.set_multithreading_enabled(engine_threads):
+            torch.autograd.grad(kept, leaves, grad, retain_graph=True)
 
     return {"forward": fwd, "fwd+bwd": fwd_bwd, "backward": bwd}
 
@@ -196,6 +200,9 @@ def main() -> None:
     parser.add_argument("--kernel-times", action="store_true", help="per-kernel times of the --warp-plans")
     parser.add_argument("--layout", default="contiguous", choices=["contiguous", "time-major"],
                         help="of u, delta, z and the output gradient")
+    parser.add_argument("--caller-thread", action="store_true",
+                        help="also time each backend's backward with the autograd engine on the calling thread "
+                             "(rows 'BACKEND@caller'; set_multithreading_enabled(False))")
     parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[flags][eN]|seq",
                         help="Warp schedules timed alone, named as parse_plan reads them (f fast math, a plain "
                              "atomics, s kept starts, b by state, w shuffles, p / q two / four threads per (chunk, "
@@ -206,6 +213,9 @@ def main() -> None:
     print(f"selective_scan {args.device} batch={batch} dim={dim} L={length} N={n} {args.dtype} "
           f"(z, D, delta_bias, softplus) {args.layout}; torch threads={torch.get_num_threads()}")
     calls = {backend: cases(backend, args.shape, args.device, dtype, args.layout) for backend in args.backends}
+    if args.caller_thread:
+        calls.update({f"{backend}@caller": cases(backend, args.shape, args.device, dtype, args.layout, False)
+                      for backend in args.backends})
     calls.update(warp_plan_calls(args.warp_plans, args.shape, args.device, dtype, args.layout))
     sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
     for _ in range(args.warmup):
