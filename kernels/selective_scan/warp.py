@@ -1216,10 +1216,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
         ct = _transposed_rows(C)
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
-        du, ddelta = empty_like_layout(u), empty_like_layout(delta)
-        dz = empty_like_layout(z) if z is not None else u
-        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
-                                     DZ: dz if z is not None else None})
+        read_strides = _strides_table(u, {DELTA: delta, Z: z, DOUT: grad_out})  # the rows chunk_carries reads
         local = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         dout = _span(grad_out)
@@ -1228,8 +1225,12 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         bias_flat = _flat(zeros if delta_bias is None else delta_bias)
         warp_runtime.launch(ks.chunk_carries, channels * nchunks,
                             [*sizes, delta_span, a_rows, ct_rows, z_span, bias_flat, dout, _rows(local, ks.vec),
-                             _flat(dt_sums), strides], like=u)
+                             _flat(dt_sums), read_strides], like=u)
         # the host work below runs while chunk_carries does; only the arrays the chunk-parallel kernels take
+        du, ddelta = empty_like_layout(u), empty_like_layout(delta)
+        dz = empty_like_layout(z) if z is not None else u
+        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
+                                     DZ: dz if z is not None else None})
         bt = _transposed_rows(B)
         arrays = [_span(u), delta_span, a_rows, _rows(bt, ks.vec), ct_rows, _flat(zeros if D is None else D),
                   z_span, bias_flat]
