@@ -1150,8 +1150,6 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     plan = plan or Plan.for_device(u.device)
     u, delta, z = (_per_step(t, plan) for t in (u, delta, z))
     nchunks = plan.chunks(length)
-    out = empty_like_layout(u)
-    strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
     channels = batch * dim
     if plan.parallel and channels * nchunks > 0:
         # the first launch (chunk_ends) goes out after only what it takes: the GPU idles until then
@@ -1163,7 +1161,10 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         ends = u.new_empty(batch, dim, nchunks, n)
         dt_sums = u.new_empty(batch, dim, nchunks)
         warp_runtime.launch(ks.chunk_ends, channels * nchunks,
-                            [*sizes, *head, bias_flat, _rows(ends, ks.vec), _flat(dt_sums), strides], like=u)
+                            [*sizes, *head, bias_flat, _rows(ends, ks.vec), _flat(dt_sums),
+                             _strides_table(u, {U: u, DELTA: delta})], like=u)  # the rows chunk_ends reads
+        out = empty_like_layout(u)
+        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
         arrays = [*head, _rows(_transposed_rows(C), ks.vec), _flat(zeros if D is None else D),
                   _span(u if z is None else z), bias_flat]
         last = u.new_zeros(batch, dim, n)
@@ -1172,6 +1173,8 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                 [*sizes, 0, 1, *arrays, _span(out), _rows(last, ks.vec), _rows(states, ks.vec), strides], u)
     else:
         ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+        out = empty_like_layout(u)
+        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
         last = u.new_zeros(batch, dim, n)
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
         _launch(ks.forward, channels, dim // B.shape[1],
