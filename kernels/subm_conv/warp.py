@@ -7,7 +7,8 @@ output n through offset o is also the pair (input n, output i) of the mirror off
 by the same thread (no two threads write one entry when coords are unique). On the CPU the lookups are
 split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
-Convolution: float16 / bfloat16 on CUDA, with ``UNILION_SUBM_IMPLICIT=1`` (off by default until timed on a GPU), by
+Convolution: float16 / bfloat16 on CUDA, with ``UNILION_SUBM_IMPLICIT=1`` (``all``: float32 too; off by default
+until timed on a GPU), by
 the implicit GEMM of ``warp_implicit`` (one Warp tile kernel a pass, reading the neighbour table directly;
 ``uses_implicit``; ``UNILION_SUBM_IMPLICIT_ORDER=1`` sorts its rows by neighbour pattern); everything else by
 ``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and sum each output's
@@ -457,15 +458,18 @@ def _cuda_rows(features: torch.Tensor) -> reference.RowKernels:
 
 driver_forward, driver_backward = reference.driver_functions(_cuda_rows, warp_plan_arrays)
 
-# The implicit GEMM (``warp_implicit``) for float16 / bfloat16 features on CUDA with "1"; off by default until it has
-# run and been timed on a GPU (its kernels are tested on the CPU, and on CUDA by tests/test_subm_implicit.py). Float32
-# stays on the gathered driver (cuBLAS float32 GEMMs), the CPU on the tiled one.
-IMPLICIT_HALF = os.environ.get("UNILION_SUBM_IMPLICIT", "0") == "1"
+# The implicit GEMM (``warp_implicit``) for float16 / bfloat16 features on CUDA with "1" (float32 too with "all", for
+# timings against cuBLAS); off by default until it has run and been timed on a GPU (its kernels are tested on the CPU,
+# and on CUDA by tests/test_subm_implicit.py). Float32 stays on the gathered driver (cuBLAS float32 GEMMs), the CPU
+# on the tiled one.
+_IMPLICIT_MODE = os.environ.get("UNILION_SUBM_IMPLICIT", "0")
+IMPLICIT_HALF = _IMPLICIT_MODE in ("1", "all")
 # "1": the implicit GEMM walks the rows sorted by neighbour pattern (``warp_implicit.schedule``: fewer GEMM rows, rows
 # stored scattered; untimed, hence off by default)
 IMPLICIT_ORDERED = os.environ.get("UNILION_SUBM_IMPLICIT_ORDER", "0") == "1"
 IMPLICIT_DEVICES = {"cuda"}  # device types that take it (tests add "cpu", where Warp runs the tile kernels too)
-_IMPLICIT_DTYPES = (torch.float16, torch.bfloat16)
+_IMPLICIT_DTYPES = (torch.float16, torch.bfloat16, torch.float32) if _IMPLICIT_MODE == "all" else (
+    torch.float16, torch.bfloat16)
 
 
 def uses_implicit(features: torch.Tensor, weight: torch.Tensor) -> bool:
