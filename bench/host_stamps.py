@@ -9,7 +9,8 @@ Functions are wrapped where they are looked up (a module attribute, a class attr
 through that lookup are counted.
 
 Workloads as ``backward_breakdown.py``: the lift at batch 1 (forward under no_grad, and fwd+bwd through
-``autograd.grad``); the scan on the paper's first block (forward and fwd+bwd through ``autograd.grad``).
+``autograd.grad``); the scan on the paper's first block (forward and fwd+bwd through ``autograd.grad``); ``map``:
+subm's kernel-map build on issue 4's LiDAR scene (``bench_subm_conv.workload``, 1e5 voxels kept at 0.35).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 
 import bench_camera_lift as lift_bench
 import bench_selective_scan as scan_bench
+import bench_subm_conv as subm_bench
 
 Target = tuple[object, str]  # (owner, attribute name)
 
@@ -36,7 +38,8 @@ def timed(targets: dict[str, Target]) -> Iterator[dict[str, list[tuple[float, fl
     times: dict[str, list[tuple[float, float]]] = {label: [] for label in targets}
     originals = []
     for label, (owner, name) in targets.items():
-        original = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+        own = isinstance(owner, type) and name in owner.__dict__  # else inherited (e.g. a torch.Tensor method)
+        original = owner.__dict__[name] if own else getattr(owner, name)
         inner = original.__func__ if isinstance(original, staticmethod) else original
 
         def wrapper(*args, _inner=inner, _label=label, **kwargs):
@@ -47,12 +50,15 @@ def timed(targets: dict[str, Target]) -> Iterator[dict[str, list[tuple[float, fl
                 times[_label].append((t0, time.perf_counter()))
 
         setattr(owner, name, staticmethod(wrapper) if isinstance(original, staticmethod) else wrapper)
-        originals.append((owner, name, original))
+        originals.append((owner, name, original, own or not isinstance(owner, type)))
     try:
         yield times
     finally:
-        for owner, name, original in originals:
-            setattr(owner, name, original)
+        for owner, name, original, restore in originals:
+            if restore:
+                setattr(owner, name, original)
+            else:
+                delattr(owner, name)
 
 
 def run(label: str, call: Callable[[], object], targets: dict[str, Target], repeat: int, device: str) -> None:
@@ -150,10 +156,32 @@ def scan_cases(device: str, shape: list[int]) -> dict[str, Callable[[], object]]
     return {"scan forward (no_grad)": forward, "scan fwd+bwd (autograd.grad)": fwd_bwd}
 
 
+def map_targets() -> dict[str, Target]:
+    subm_conv = importlib.import_module("unilion.autograd.subm_conv")
+    from unilion.kernels import warp_runtime
+    from unilion.kernels.subm_conv import warp as warp_subm
+
+    return {
+        "build_kernel_map": (subm_conv, "build_kernel_map"),
+        "  warp neighbors (hash insert, lookups)": (warp_subm, "neighbors"),
+        "    warp_runtime.launch": (warp_runtime, "launch"),
+        "  Tensor.tolist (D2H, sync)": (torch.Tensor, "tolist"),
+        "  _nonzero (the pair list)": (subm_conv, "_nonzero"),
+        "  Tensor.aminmax (bounds)": (torch.Tensor, "aminmax"),
+    }
+
+
+def map_cases(device: str) -> dict[str, Callable[[], object]]:
+    subm_conv = importlib.import_module("unilion.autograd.subm_conv")
+    coords = subm_bench.workload(100_000, 0.35)[0].to(device)
+    return {"subm kernel map (issue 4's scene)":
+            lambda: subm_conv.build_kernel_map(coords, subm_bench.SPATIAL_SHAPE, 3, backend="warp")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--ops", nargs="+", default=["lift", "scan"], choices=["lift", "scan"])
+    parser.add_argument("--ops", nargs="+", default=["lift", "scan"], choices=["lift", "scan", "map"])
     parser.add_argument("--scan-shape", type=int, nargs=4, default=[37, 256, 4096, 16])
     parser.add_argument("--repeat", type=int, default=20)
     args = parser.parse_args()
@@ -165,6 +193,9 @@ def main() -> None:
     if "scan" in args.ops:
         for label, call in scan_cases(args.device, args.scan_shape).items():
             run(label, call, scan_targets(), args.repeat, args.device)
+    if "map" in args.ops:
+        for label, call in map_cases(args.device).items():
+            run(label, call, map_targets(), args.repeat, args.device)
 
 
 if __name__ == "__main__":
