@@ -103,7 +103,7 @@ def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list
     """Warp's array descriptor of ``shape`` / ``byte_strides`` from ``tensor``'s first element, holding ``tensor``
     (kept alive as long as the descriptor)."""
     kind = _descriptor_type()
-    descriptor = kind.__new__(kind)  # zero-filled (grad 0, flags 0); field by field: 0.6 us less than __init__
+    descriptor = kind.__new__(kind)  # zero-filled (grad 0, flags 0); set field by field (0.4 us less than __init__)
     descriptor.data = tensor.data_ptr()
     descriptor.ndim = ndim = len(shape)
     if ndim == 1:
@@ -114,7 +114,7 @@ def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list
             extents[i], steps[i] = shape[i], byte_strides[i]
     descriptor._tensor = tensor
     # the (Warp dtype, rank) it stands for: what ``concrete`` resolves a generic kernel by
-    descriptor._wp_type = (warp_dtype, len(shape))
+    descriptor._wp_type = (warp_dtype, ndim)
     return descriptor
 
 
