@@ -16,7 +16,7 @@ from unilion.autograd import checks
 from unilion.autograd.camera_geometry import MISALIGNMENT_LEVELS, perturb_extrinsics
 from unilion.autograd.sparse_voxels import SparseVoxels
 from unilion.autograd.voxelize import check_grid
-from unilion.kernels import current_backend, kernel
+from unilion.kernels import current_backend, kernel, kernel_inputs
 from unilion.kernels.camera_lift.reference import LiftGrid
 
 __all__ = ["MISALIGNMENT_LEVELS", "camera_lift", "perturb_extrinsics", "project_points_to_cameras"]
@@ -32,9 +32,9 @@ class CameraLiftFn(torch.autograd.Function):
     def forward(ctx, depth_probs: torch.Tensor, features: torch.Tensor, params: torch.Tensor, grid: LiftGrid,
                 backend: str):
         batch, cams, channels, height, width = features.shape
-        # detach: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
-        probs = depth_probs.detach().contiguous()
-        rows = features.detach().permute(0, 1, 3, 4, 2).reshape(batch * cams * height * width, channels)
+        depth_probs, features = kernel_inputs(backend, depth_probs, features)
+        probs = depth_probs.contiguous()
+        rows = features.permute(0, 1, 3, 4, 2).reshape(batch * cams * height * width, channels)
         rows = rows.contiguous()
         coords, out, inverse, bins, weights = kernel(_OP, "lift_forward", backend)(probs, rows, params, grid)
         ctx.grid, ctx.backend, ctx.probs_shape = grid, backend, tuple(probs.shape)
@@ -50,9 +50,9 @@ class CameraLiftFn(torch.autograd.Function):
             return None, None, None, None, None
         rows, inverse, bins, weights = ctx.saved_tensors
         need_probs, need_features = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        (grad_out,) = kernel_inputs(ctx.backend, grad_out)
         grad_rows, grad_probs = kernel(_OP, "lift_backward", ctx.backend)(
-            grad_out.detach().contiguous(), rows, inverse, bins, weights, ctx.probs_shape, ctx.grid,
-            need_features, need_probs)
+            grad_out.contiguous(), rows, inverse, bins, weights, ctx.probs_shape, ctx.grid, need_features, need_probs)
         grad_features = None
         if grad_rows is not None:
             batch, cams, channels, height, width = ctx.features_shape

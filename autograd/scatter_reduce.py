@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from unilion.autograd import checks
-from unilion.kernels import current_backend, kernel
+from unilion.kernels import current_backend, kernel, kernel_inputs
 
 REDUCTIONS = ("sum", "mean", "max")
 _COMPUTE_DTYPES = (torch.float32, torch.float64)
@@ -36,8 +36,8 @@ def check_index(name: str, index: torch.Tensor, length: int, upper: int, device:
 class SegmentReduce(torch.autograd.Function):
     @staticmethod
     def forward(ctx, src: torch.Tensor, index: torch.Tensor, num_segments: int, reduce: str, backend: str):
-        # detach: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
-        out, aux = kernel("scatter_reduce", "segment_reduce", backend)(src.detach(), index, num_segments, reduce)
+        out, aux = kernel("scatter_reduce", "segment_reduce", backend)(*kernel_inputs(backend, src), index,
+                                                                        num_segments, reduce)
         ctx.reduce, ctx.backend, ctx.num_rows = reduce, backend, src.shape[0]
         ctx.save_for_backward(index, aux if aux is not None else index.new_empty(0))
         if aux is not None:
@@ -63,7 +63,7 @@ class GatherRows(torch.autograd.Function):
     def forward(ctx, src: torch.Tensor, index: torch.Tensor, backend: str):
         ctx.backend, ctx.num_rows = backend, src.shape[0]
         ctx.save_for_backward(index)
-        return kernel("scatter_reduce", "gather_rows", backend)(src.detach(), index)
+        return kernel("scatter_reduce", "gather_rows", backend)(*kernel_inputs(backend, src), index)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from unilion.autograd import checks
-from unilion.kernels import current_backend, kernel
+from unilion.kernels import current_backend, kernel, kernel_inputs
 
 _OP = "selective_scan"
 
@@ -25,8 +25,7 @@ class SelectiveScanFn(torch.autograd.Function):
                 D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
                 delta_softplus: bool, return_last_state: bool, backend: str):
         needs_grad = any(ctx.needs_input_grad[:8])
-        # detach: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
-        plain = [None if t is None else t.detach() for t in (u, delta, A, B, C, D, z, delta_bias)]
+        plain = kernel_inputs(backend, u, delta, A, B, C, D, z, delta_bias)
         out, last, saved = kernel(_OP, "forward", backend)(*plain, delta_softplus, needs_grad)
         ctx.delta_softplus, ctx.backend = delta_softplus, backend
         ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, saved)
@@ -35,10 +34,10 @@ class SelectiveScanFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor | None, grad_last: torch.Tensor | None = None):
-        u, delta, A, B, C, D, z, delta_bias, saved = (None if t is None else t.detach() for t in ctx.saved_tensors)
-        grad_out = torch.zeros_like(u) if grad_out is None else grad_out.detach()
-        if grad_last is not None:
-            grad_last = grad_last.detach().contiguous()
+        u, delta, A, B, C, D, z, delta_bias, saved = kernel_inputs(ctx.backend, *ctx.saved_tensors)
+        grad_out, grad_last = kernel_inputs(ctx.backend, grad_out, grad_last)
+        grad_out = torch.zeros_like(u) if grad_out is None else grad_out
+        grad_last = None if grad_last is None else grad_last.contiguous()
         grads = kernel(_OP, "backward", ctx.backend)(grad_out, grad_last, u, delta, A, B, C, D, z, delta_bias,
                                                      ctx.delta_softplus, saved)
         return (*grads, None, None, None)

@@ -55,3 +55,17 @@ def kernel(op: str, function: str, backend: str | None = None) -> Callable[..., 
     """The ``function`` of op ``op`` (a folder of ``unilion.kernels``) in the resolved backend."""
     module = importlib.import_module(f"unilion.kernels.{op}.{current_backend(backend)}")
     return getattr(module, function)
+
+
+# Backends that are handed detached tensors: Taichi probes the ``.grad`` of the torch tensors it is given (a warning
+# on non-leaf tensors); Warp and the reference read them as they are (a detach costs ~0.7 us of host time a tensor).
+_DETACHED = frozenset({"taichi"})
+
+
+def kernel_inputs(backend: str, *tensors: Any) -> list[Any]:
+    """``tensors`` as ``backend``'s kernels take them inside an autograd Function: detached where the backend needs
+    it (``None`` entries pass through)."""
+    if backend in _DETACHED:
+        return [None if t is None else t.detach() for t in tensors]
+    return list(tensors)
+

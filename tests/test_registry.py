@@ -55,3 +55,17 @@ def test_each_backend_is_used(backend):
     assert torch.equal(out, torch.tensor([[2.0, 3.0], [4.0, 6.0]]))
     assert f"unilion.kernels.scatter_reduce.{backend}" in sys.modules
     assert backend in BACKENDS
+
+
+def test_kernel_inputs_detach_for_taichi_only():
+    from unilion.kernels import kernel_inputs
+
+    leaf = torch.ones(3, requires_grad=True)
+    non_leaf = leaf * 2
+    for backend in ("warp", "reference"):
+        same = kernel_inputs(backend, leaf, None, non_leaf)
+        assert same[0] is leaf and same[1] is None and same[2] is non_leaf
+    detached = kernel_inputs("taichi", leaf, None, non_leaf)
+    assert detached[1] is None
+    assert not detached[0].requires_grad and not detached[2].requires_grad
+    assert detached[2].data_ptr() == non_leaf.data_ptr()
