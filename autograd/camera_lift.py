@@ -36,10 +36,13 @@ class CameraLiftFn(torch.autograd.Function):
         probs = depth_probs.contiguous()
         rows = features.permute(0, 1, 3, 4, 2).reshape(batch * cams * height * width, channels)
         rows = rows.contiguous()
-        coords, out, inverse, bins, weights = kernel(_OP, "lift_forward", backend)(probs, rows, params, grid)
+        for_backward = any(ctx.needs_input_grad[:2])  # False: no autograd graph (plain inputs), nothing to keep
+        coords, out, inverse, bins, weights = kernel(_OP, "lift_forward", backend)(probs, rows, params, grid,
+                                                                                   for_backward)
         ctx.grid, ctx.backend, ctx.probs_shape = grid, backend, tuple(probs.shape)
         ctx.features_shape = tuple(features.shape)
-        ctx.save_for_backward(rows, inverse, bins, weights)
+        if for_backward:
+            ctx.save_for_backward(rows, inverse, bins, weights)
         ctx.mark_non_differentiable(coords)
         ctx.set_materialize_grads(False)  # no zero-filled [M, 4] gradient for the coords (a launch on CUDA)
         return out, coords

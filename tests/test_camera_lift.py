@@ -167,6 +167,20 @@ def test_warp_bounded_forward_matches_reference(bounded_calls, case, dtype):
     assert len(bounded_calls) == 1, "the bounded lift must be the path taken"
 
 
+def test_warp_bounded_forward_without_grad_keeps_nothing(bounded_calls):
+    """Plain inputs: the bounded path copies out only coords and features (``take_forward``), the same bits as
+    with inputs that need gradients (which also keep the backward's arrays and get their gradients)."""
+    probs, features = random_inputs(1, 2, 40, 8, 12, 20, seed=5)
+    cams = surround_cameras(1, 2, 12, 20, seed=2, focal=120.0)
+    plain = lift(probs, features, *cams, None, None, None, backend="warp")
+    p, f = probs.clone().requires_grad_(), features.clone().requires_grad_()
+    tracked = lift(p, f, *cams, None, None, None, backend="warp")
+    assert len(bounded_calls) == 2 and plain.features.grad_fn is None
+    assert torch.equal(plain.coords, tracked.coords) and torch.equal(plain.features, tracked.features.detach())
+    tracked.features.sum().backward()
+    assert p.grad is not None and f.grad is not None and f.grad.abs().sum() > 0
+
+
 def bounded_and_launch_results(monkeypatch, bounded: bool, probs, features, cams, **kw):
     """(coords, features, d probs, d features) of the Warp lift on the CPU, bounded or launch by launch."""
     import unilion.kernels.camera_lift.warp as warp_lift

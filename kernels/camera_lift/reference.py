@@ -91,13 +91,15 @@ def candidate_keys(bins: torch.Tensor, params: torch.Tensor, shape: tuple[int, .
     return torch.where(valid, keys, torch.full_like(keys, -1)).reshape(-1)
 
 
-def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid,
+                 for_backward: bool = True
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
     """Lift and merge.
 
     depth_probs float [B, N, D, H, W]; rows [B*N*H*W, C] the features pixel-major, same dtype; params float64
     [B*N, PARAMS] lift rows. -> (coords int32 [M, 4] sorted by key, features [M, C], inverse int64 [Q]
-    (voxel of each candidate, -1 outside), bins int32 [Q], weights [Q] (kept probability, or 1)).
+    (voxel of each candidate, -1 outside), bins int32 [Q], weights [Q] (kept probability, or 1)). With
+    ``for_backward`` False a backend may return None for the last three (what only the backward reads).
     """
     bins, probs = top_k_bins(depth_probs, grid.k)
     keys = candidate_keys(bins, params, tuple(depth_probs.shape), grid)

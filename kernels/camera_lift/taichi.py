@@ -147,9 +147,10 @@ def _scalar(dtype: torch.dtype) -> Any:
     return ti.f64 if dtype == torch.float64 else ti.f32
 
 
-def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid
+def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid,
+                 for_backward: bool = True
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Lift and merge; arguments and results as the reference's ``lift_forward``."""
+    """Lift and merge; arguments and results as the reference's ``lift_forward`` (always all five)."""
     batch, cams, depth_bins, height, width = depth_probs.shape
     pixels, channels = rows.shape
     device = rows.device

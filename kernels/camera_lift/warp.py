@@ -340,15 +340,17 @@ def _sum_candidates(order: torch.Tensor, starts: torch.Tensor, counts: torch.Ten
                                                    wc.karg(weights), lanes, _rows(out)[0]], rows)
 
 
-def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def lift_forward(depth_probs: torch.Tensor, rows: torch.Tensor, params: torch.Tensor, grid: LiftGrid,
+                 for_backward: bool = True
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
     """Lift and merge; arguments and results as the reference's ``lift_forward``. On CUDA (and where
     ``BOUNDED_ON_CPU`` asks, eagerly), through ``lift_forward_bounded`` replayed as a CUDA graph per input shape
-    (``cuda_graphs``) where ``uses_bounded`` allows; else launch by launch, with a host sync for the voxel count."""
+    (``cuda_graphs``) where ``uses_bounded`` allows (``for_backward`` False: the backward's three arrays are not
+    copied out of the graph, None instead); else launch by launch, with a host sync for the voxel count."""
     if uses_bounded(depth_probs, rows, grid):
         return cuda_graphs.run(("camera_lift.warp.lift_forward_bounded", grid),
                                functools.partial(lift_forward_bounded, grid=grid), (depth_probs, rows, params),
-                               take_bounded)
+                               take_bounded if for_backward else take_forward)
     batch = depth_probs.shape[0]
     channels = rows.shape[1]
     device = rows.device
@@ -423,13 +425,19 @@ def lift_forward_bounded(depth_probs: torch.Tensor, rows: torch.Tensor, params: 
     return BoundedLift(coords, out, inverse, bins, weights, voxels)
 
 
+def take_forward(result: BoundedLift) -> tuple[torch.Tensor, torch.Tensor, None, None, None]:
+    """``take_bounded`` without the arrays only the backward reads (inverse, bins, weights: None)."""
+    m = int(result.voxels.item())
+    return result.coords[:m].clone(), result.features[:m].clone(), None, None, None
+
+
 def take_bounded(result: BoundedLift) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``lift_forward``'s results copied out of a ``BoundedLift`` (a CUDA graph's buffers): reads the voxel count
     (the one host sync)."""
     # the copies that need no count first: their host time overlaps the graph's run, not the wait after it
     inverse, bins, weights = result.inverse.clone(), result.bins.clone(), result.weights.clone()
-    m = int(result.voxels.item())
-    return result.coords[:m].clone(), result.features[:m].clone(), inverse, bins, weights
+    coords, features, *_ = take_forward(result)
+    return coords, features, inverse, bins, weights
 
 
 def lift_backward(grad_out: torch.Tensor, rows: torch.Tensor, inverse: torch.Tensor, bins: torch.Tensor,
