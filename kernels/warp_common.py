@@ -4,6 +4,7 @@ keys, row gathers and small launch helpers."""
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 from typing import Any
 
 import torch
@@ -13,6 +14,13 @@ from unilion.kernels import warp_runtime
 wp = warp_runtime.warp()
 
 EMPTY = wp.constant(wp.int64(-1))
+
+
+@functools.lru_cache(maxsize=512)
+def vector(kind: Any, *values: Any) -> Any:
+    """A Warp vector launch argument, ``kind(*values)`` (e.g. ``vector(wp.vec3l, x, y, z)``), built once per value:
+    a Warp vector costs about 1.4 us of host time to build, and a launch only reads it."""
+    return kind(*values)
 
 
 @wp.func

@@ -311,9 +311,10 @@ def _launch_candidates(depth_probs: torch.Tensor, rows: torch.Tensor, params: to
     kernel = _candidates_kernel(grid.k, wc.scalar_name(rows.dtype), lanes, packed)
     wc.launch_sharded(kernel, batch * cams * hw // lanes, 1,
                    [wc.karg(bits, wp.types.vector(length=lanes, dtype=wp.int32)), wc.karg(tiles),
-                    bin_bits(depth_bins), wc.karg(params), cams, width, wp.vec2d(*grid.pixel_step),
-                    wp.vec2d(grid.depth_start, grid.depth_step), wp.vec3d(*grid.range_min),
-                    wp.vec3d(*grid.voxel_size), wp.vec3d(x_size, y_size, z_size), _shape_xyz(grid),
+                    bin_bits(depth_bins), wc.karg(params), cams, width, wc.vector(wp.vec2d, *grid.pixel_step),
+                    wc.vector(wp.vec2d, grid.depth_start, grid.depth_step), wc.vector(wp.vec3d, *grid.range_min),
+                    wc.vector(wp.vec3d, *grid.voxel_size), wc.vector(wp.vec3d, x_size, y_size, z_size),
+                    _shape_xyz(grid),
                     int(grid.weight_by_prob), wc.karg(keys), wc.karg(bins), wc.karg(weights),
                     wc.karg(weights.view(torch.int32) if packed else bits.view(-1))], rows, grain=1024 // lanes)
     return keys, bins, weights
@@ -321,7 +322,7 @@ def _launch_candidates(depth_probs: torch.Tensor, rows: torch.Tensor, params: to
 
 def _shape_xyz(grid: LiftGrid) -> Any:
     z_size, y_size, x_size = grid.spatial_shape
-    return wp.vec3l(x_size, y_size, z_size)
+    return wc.vector(wp.vec3l, x_size, y_size, z_size)
 
 
 def _max_key(batch: int, grid: LiftGrid) -> int:

@@ -17,8 +17,8 @@ def merge_coords(coords: torch.Tensor, spatial_shape: tuple[int, int, int], down
     (unique coords int32 [M, 4] on the merged grid sorted by key, inverse int64 [N], counts int32 [M])."""
     n = coords.shape[0]
     z_size, y_size, x_size = merged_shape(spatial_shape, downscale)
-    shape = wp.vec3l(x_size, y_size, z_size)
+    shape = wc.vector(wp.vec3l, x_size, y_size, z_size)
     keys = torch.empty(n, dtype=torch.int64, device=coords.device)
-    wc.launch(wc.linear_keys, n, [wc.karg(coords), wp.vec3l(*downscale), shape, wc.karg(keys)], coords)
+    wc.launch(wc.linear_keys, n, [wc.karg(coords), wc.vector(wp.vec3l, *downscale), shape, wc.karg(keys)], coords)
     batch_bound = int(coords[:, 0].max()) + 1 if n else 1
     return unique_coords(keys, batch_bound * z_size * y_size * x_size - 1, shape)

@@ -19,7 +19,6 @@ runs on torch's gathers, GEMMs and sparse sums.
 
 from __future__ import annotations
 
-import functools
 import os
 import sys
 from collections.abc import Callable
@@ -124,14 +123,6 @@ def lookup_neighbors(coords: wp.array2d(dtype=wp.int32), table: wp.array(dtype=w
                     probe = (probe + wp.int64(1)) & mask
 
 
-@functools.lru_cache(maxsize=64)
-def _vectors(spatial_shape: Int3, kernel_size: Int3, dilation: Int3) -> tuple[Any, Any, Any, Any]:
-    """The lookups' Warp vector arguments, built once per geometry (about 1.4 us each on the host): (X, Y, Z) as
-    vec3l, and (Z, Y, X) shape, kernel size and dilation as vec3i."""
-    z_size, y_size, x_size = spatial_shape
-    return wp.vec3l(x_size, y_size, z_size), wp.vec3i(*spatial_shape), wp.vec3i(*kernel_size), wp.vec3i(*dilation)
-
-
 def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dilation: Int3,
               fold_duplicates: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """coords int32 [N, 4] (b, z, y, x) -> (neighbors int32 [K, N], number of duplicated coords: an int64 [1]
@@ -144,12 +135,12 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
     if n == 0:
         return table_out, torch.zeros(1, dtype=torch.int64, device=device)
     coords = coords.contiguous()
-    shape_xyz, shape_zyx, kernel_zyx, dilation_zyx = _vectors(tuple(spatial_shape), tuple(kernel_size), tuple(dilation))
+    z_size, y_size, x_size = spatial_shape
     capacity = table_capacity(n)
     table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
     slot_of = torch.empty(n, dtype=torch.int64, device=device)
-    wc.launch(insert_voxels, n, [wc.karg(coords), shape_xyz, wc.karg(table), capacity - 1,
-                                 wc.karg(slot_of)], coords)
+    wc.launch(insert_voxels, n, [wc.karg(coords), wc.vector(wp.vec3l, x_size, y_size, z_size), wc.karg(table),
+                                 capacity - 1, wc.karg(slot_of)], coords)
     owner = torch.full((capacity,), -1, dtype=torch.int32, device=device)
     wc.launch(claim_slots, n, [wc.karg(slot_of), wc.karg(owner), num_offsets // 2, wc.karg(table_out)], coords)
     duplicates = torch.zeros(1, dtype=torch.int64, device=device)
@@ -161,7 +152,8 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
         # voxels split over a few concurrent launches (no two threads write one entry).
         half = num_offsets // 2
         per_thread = 1 if device.type == "cuda" else half
-        args = [wc.karg(coords), wc.karg(table), wc.karg(owner), capacity - 1, shape_zyx, kernel_zyx, dilation_zyx]
+        args = [wc.karg(coords), wc.karg(table), wc.karg(owner), capacity - 1, wc.vector(wp.vec3i, *spatial_shape),
+                wc.vector(wp.vec3i, *kernel_size), wc.vector(wp.vec3i, *dilation)]
 
         def lookup(first: int, count: int) -> None:
             wc.launch(lookup_neighbors, (count, -(-half // per_thread)),

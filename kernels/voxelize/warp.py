@@ -43,8 +43,9 @@ def point_keys(points: torch.Tensor, batch_idx: torch.Tensor, range_min: tuple[f
     vec = _vec3(points.dtype)
     keys = torch.empty(points.shape[0], dtype=torch.int64, device=points.device)
     wc.launch(point_keys_kernel, points.shape[0],
-              [wc.karg(points), wc.karg(batch_idx), vec(*range_min), vec(*voxel_size), vec(x_size, y_size, z_size),
-               wp.vec3l(x_size, y_size, z_size), wc.karg(keys)], points)
+              [wc.karg(points), wc.karg(batch_idx), wc.vector(vec, *range_min), wc.vector(vec, *voxel_size),
+               wc.vector(vec, x_size, y_size, z_size), wc.vector(wp.vec3l, x_size, y_size, z_size), wc.karg(keys)],
+              points)
     return keys
 
 
@@ -55,4 +56,4 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, range_min: tuple[flo
     z_size, y_size, x_size = spatial_shape
     keys = point_keys(points, batch_idx, range_min, voxel_size, spatial_shape)
     batch_bound = int(batch_idx.max()) + 1 if batch_idx.shape[0] else 1
-    return unique_coords(keys, batch_bound * z_size * y_size * x_size - 1, wp.vec3l(x_size, y_size, z_size))
+    return unique_coords(keys, batch_bound * z_size * y_size * x_size - 1, wc.vector(wp.vec3l, x_size, y_size, z_size))

@@ -126,8 +126,9 @@ def window_partition(coords: torch.Tensor, spatial_shape: tuple[int, int, int], 
     n = coords.shape[0]
     keys_x = torch.empty(n, dtype=torch.int64, device=coords.device)
     keys_y = torch.empty_like(keys_x)
-    wc.launch(order_keys_kernel, n, [wc.karg(coords), wp.vec3l(*layout.window), wp.vec3l(*layout.shift),
-                                     wp.vec3l(*layout.num_windows), wc.karg(keys_x), wc.karg(keys_y)], coords)
+    wc.launch(order_keys_kernel, n, [wc.karg(coords), wc.vector(wp.vec3l, *layout.window),
+                                     wc.vector(wp.vec3l, *layout.shift), wc.vector(wp.vec3l, *layout.num_windows),
+                                     wc.karg(keys_x), wc.karg(keys_y)], coords)
     counts = torch.zeros(batch_size, dtype=torch.int64, device=coords.device)
     wc.launch(count_samples, n, [wc.karg(coords), wc.karg(counts)], coords)
     max_key = batch_size * layout.key_bound - 1
