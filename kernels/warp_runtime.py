@@ -106,12 +106,9 @@ def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list
     descriptor = kind.__new__(kind)  # zero-filled (grad 0, flags 0); set field by field (0.4 us less than __init__)
     descriptor.data = tensor.data_ptr()
     descriptor.ndim = ndim = len(shape)
-    if ndim == 1:
-        descriptor.shape[0], descriptor.strides[0] = shape[0], byte_strides[0]
-    else:
-        extents, steps = descriptor.shape, descriptor.strides
-        for i in range(ndim):
-            extents[i], steps[i] = shape[i], byte_strides[i]
+    extents, steps = descriptor.shape, descriptor.strides
+    for i in range(ndim):
+        extents[i], steps[i] = shape[i], byte_strides[i]
     descriptor._tensor = tensor
     # the (Warp dtype, rank) it stands for: what ``concrete`` resolves a generic kernel by
     descriptor._wp_type = (warp_dtype, ndim)

@@ -1058,6 +1058,23 @@ def _device_strides(rows: tuple[tuple[int, ...], ...], device: torch.device) -> 
     return table, warp_runtime.kernel_array(table, dtype=warp_runtime.warp().vec3i)
 
 
+def _forward_output(u: torch.Tensor, delta: torch.Tensor, z: torch.Tensor | None) -> tuple[torch.Tensor, Any]:
+    """The forward's output (laid out as u) and the strides table of its launches."""
+    out = empty_like_layout(u)
+    return out, _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
+
+
+def _gradient_outputs(u: torch.Tensor, delta: torch.Tensor, z: torch.Tensor | None, grad_out: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Any]:
+    """The backward's du, ddelta, dz (u where z is None; each laid out as its input) and the strides table of
+    the launches that write them."""
+    du, ddelta = empty_like_layout(u), empty_like_layout(delta)
+    dz = empty_like_layout(z) if z is not None else u
+    strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
+                                 DZ: dz if z is not None else None})
+    return du, ddelta, dz, strides
+
+
 def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
     """An uninitialised (batch, dim, L) tensor laid out as ``t`` is: time-major (``stride(1) < stride(2)``,
     as a transposed (batch, L, dim) tensor) or contiguous."""
@@ -1163,8 +1180,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         warp_runtime.launch(ks.chunk_ends, channels * nchunks,
                             [*sizes, *head, bias_flat, _rows(ends, ks.vec), _flat(dt_sums),
                              _strides_table(u, {U: u, DELTA: delta})], like=u)  # the rows chunk_ends reads
-        out = empty_like_layout(u)
-        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
+        out, strides = _forward_output(u, delta, z)
         arrays = [*head, _rows(_transposed_rows(C), ks.vec), _flat(zeros if D is None else D),
                   _span(u if z is None else z), bias_flat]
         last = u.new_zeros(batch, dim, n)
@@ -1173,8 +1189,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                 [*sizes, 0, 1, *arrays, _span(out), _rows(last, ks.vec), _rows(states, ks.vec), strides], u)
     else:
         ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
-        out = empty_like_layout(u)
-        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, OUT: out})
+        out, strides = _forward_output(u, delta, z)
         last = u.new_zeros(batch, dim, n)
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
         _launch(ks.forward, channels, dim // B.shape[1],
@@ -1230,10 +1245,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                             [*sizes, delta_span, a_rows, ct_rows, z_span, bias_flat, dout, _rows(local, ks.vec),
                              _flat(dt_sums), read_strides], like=u)
         # the host work below runs while chunk_carries does; only the arrays the chunk-parallel kernels take
-        du, ddelta = empty_like_layout(u), empty_like_layout(delta)
-        dz = empty_like_layout(z) if z is not None else u
-        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
-                                     DZ: dz if z is not None else None})
+        du, ddelta, dz, strides = _gradient_outputs(u, delta, z, grad_out)
         bt = _transposed_rows(B)
         arrays = [_span(u), delta_span, a_rows, _rows(bt, ks.vec), ct_rows, _flat(zeros if D is None else D),
                   z_span, bias_flat]
@@ -1262,10 +1274,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                 dBt, dCt = dBt.sum(0), dCt.sum(0)
     else:
         ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
-        du, ddelta = empty_like_layout(u), empty_like_layout(delta)
-        dz = empty_like_layout(z) if z is not None else u
-        strides = _strides_table(u, {U: u, DELTA: delta, Z: z, DOUT: grad_out, DU: du, DDELTA: ddelta,
-                                     DZ: dz if z is not None else None})
+        du, ddelta, dz, strides = _gradient_outputs(u, delta, z, grad_out)
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, 1, False)
         outputs = [_span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _flat(dBt),
                    _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)]

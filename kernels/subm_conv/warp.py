@@ -8,9 +8,9 @@ by the same thread (no two threads write one entry when coords are unique). On t
 split over concurrent launches, one per torch thread (Warp's CPU launches are single-threaded).
 
 Convolution: float16 / bfloat16 on CUDA, with ``UNILION_SUBM_IMPLICIT=1`` (``all``: float32 too; off by default
-until timed on a GPU), by
-the implicit GEMM of ``warp_implicit`` (one Warp tile kernel a pass, reading the neighbour table directly;
-``uses_implicit``; ``UNILION_SUBM_IMPLICIT_ORDER=1`` sorts its rows by neighbour pattern); everything else by
+until timed on a GPU), by the implicit GEMM of ``warp_implicit`` (one Warp tile kernel a pass, reading the neighbour
+table directly; ``uses_implicit``; ``UNILION_SUBM_IMPLICIT_ORDER=1`` sorts its rows by neighbour pattern); everything
+else by
 ``reference.driver_functions``. On CUDA these Warp kernels gather every pair's input row and sum each output's
 pair rows of the per-offset GEMMs (deterministic, no atomics). On the CPU, where Warp runs kernels on one thread,
 unvectorised across rows (3-4x slower than torch's row copies measured on 1e5 x 128 rows), the tiled CPU driver
@@ -474,7 +474,8 @@ _IMPLICIT_DTYPES = (torch.float16, torch.bfloat16, torch.float32) if _IMPLICIT_M
 
 def uses_implicit(features: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether ``forward`` / ``backward`` run the implicit GEMM for these features [N, C_in] and weight [K, C_in,
-    C_out]: ``IMPLICIT_HALF`` on, a device type of ``IMPLICIT_DEVICES``, a half dtype, ``implicit_supported``."""
+    C_out]: ``IMPLICIT_HALF`` on, a device type of ``IMPLICIT_DEVICES``, a dtype of ``_IMPLICIT_DTYPES`` (the half
+    types; float32 too with ``UNILION_SUBM_IMPLICIT=all``), ``implicit_supported``."""
     return (IMPLICIT_HALF and features.device.type in IMPLICIT_DEVICES and features.dtype in _IMPLICIT_DTYPES
             and warp_implicit.implicit_supported(features, weight))
 
