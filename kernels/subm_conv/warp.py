@@ -55,20 +55,18 @@ def cpu_parallel(run: Callable[[int, int], None], n: int, min_rows: int = 4096) 
 
 @wp.kernel
 def insert_voxels(coords: wp.array2d(dtype=wp.int32), shape_xyz: wp.vec3l, table: wp.array(dtype=wp.int64),
-                  mask: wp.int64, slot_of: wp.array(dtype=wp.int64)):
-    """Insert voxel i's linear key (coords inside the grid); slot_of[i] = its slot."""
+                  mask: wp.int64, centre: int, slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32),
+                  neighbors: wp.array2d(dtype=wp.int32), duplicates: wp.array(dtype=wp.int64)):
+    """Insert voxel i's linear key (coords inside the grid): slot_of[i] = its slot, owner[slot] = a voxel inserted
+    there (the last writer among duplicates), and the centre offset's row of the table (every voxel its own
+    neighbour); thread 0 zeroes the duplicate count (added to by later launches only)."""
     i = wp.tid()
-    slot_of[i] = wc.insert_key(table, mask, wc.coords_key(coords, i, wp.vec3l(1, 1, 1), shape_xyz))
-
-
-@wp.kernel
-def claim_slots(slot_of: wp.array(dtype=wp.int64), owner: wp.array(dtype=wp.int32), centre: int,
-                neighbors: wp.array2d(dtype=wp.int32)):
-    """owner[slot] = a voxel inserted there (the last writer among duplicates); the centre offset's row of the
-    table: every voxel its own neighbour."""
-    i = wp.tid()
-    owner[slot_of[i]] = i
+    slot = wc.insert_key(table, mask, wc.coords_key(coords, i, wp.vec3l(1, 1, 1), shape_xyz))
+    slot_of[i] = slot
+    owner[slot] = i
     neighbors[centre, i] = i
+    if i == 0:
+        duplicates[0] = wp.int64(0)
 
 
 @wp.kernel
@@ -137,13 +135,16 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
     coords = coords.contiguous()
     z_size, y_size, x_size = spatial_shape
     capacity = table_capacity(n)
-    table = torch.full((capacity,), -1, dtype=torch.int64, device=device)
-    slot_of = torch.empty(n, dtype=torch.int64, device=device)
+    # One fill for the hash table (int64 [capacity], empty = -1), the slot owners (int32 [capacity], viewed from
+    # capacity / 2 int64 words of -1), the duplicate count (zeroed by the insert) and slot_of (written whole).
+    scratch = torch.full((capacity + capacity // 2 + 1 + n,), -1, dtype=torch.int64, device=device)
+    table = scratch[:capacity]
+    owner = scratch[capacity:capacity + capacity // 2].view(torch.int32)
+    duplicates = scratch[capacity + capacity // 2:capacity + capacity // 2 + 1]
+    slot_of = scratch[capacity + capacity // 2 + 1:]
     wc.launch(insert_voxels, n, [wc.karg(coords), wc.vector(wp.vec3l, x_size, y_size, z_size), wc.karg(table),
-                                 capacity - 1, wc.karg(slot_of)], coords)
-    owner = torch.full((capacity,), -1, dtype=torch.int32, device=device)
-    wc.launch(claim_slots, n, [wc.karg(slot_of), wc.karg(owner), num_offsets // 2, wc.karg(table_out)], coords)
-    duplicates = torch.zeros(1, dtype=torch.int64, device=device)
+                                 capacity - 1, num_offsets // 2, wc.karg(slot_of), wc.karg(owner), wc.karg(table_out),
+                                 wc.karg(duplicates)], coords)
     folded = (device.type == "cuda" if fold_duplicates is None else fold_duplicates) and num_offsets > 1
     if not folded:
         wc.launch(count_duplicates, n, [wc.karg(slot_of), wc.karg(owner), wc.karg(duplicates)], coords)
