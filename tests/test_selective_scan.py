@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
@@ -196,6 +198,33 @@ def test_warp_cuda_partials_give_the_same_gradients_every_run():
         assert torch.equal(a, b), name
 
 
+@contextlib.contextmanager
+def uninitialised_memory_as_nan() -> Iterator[None]:
+    """``torch.empty`` and its kin fill floats with NaN inside (PyTorch's deterministic mode)."""
+    previous = torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory
+    torch.use_deterministic_algorithms(True)
+    torch.utils.deterministic.fill_uninitialized_memory = True
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous[0])
+        torch.utils.deterministic.fill_uninitialized_memory = previous[1]
+
+
+def test_uninitialised_memory_as_nan_fills_empty_tensors():
+    with uninitialised_memory_as_nan():
+        assert torch.empty(4).isnan().all()
+
+
+@pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(7, 4, z=False, D=False, bias=False)],
+                         ids=str)
+def test_warp_sequential_schedule_writes_every_gradient_entry(case):
+    """The CPU's sequential schedule (the default there) against the reference, its outputs allocated as NaN."""
+    from unilion.kernels.selective_scan import warp
+
+    check_plan_against_reference(warp.Plan.for_device(torch.device("cpu")), case, torch.device("cpu"))
+
+
 def check_plan_against_reference(plan, case: Case, device: torch.device) -> None:
     """Forward and backward of the Warp scan under ``plan`` on ``device`` equal the float64 CPU reference."""
     from unilion.kernels.selective_scan import reference, warp
@@ -212,8 +241,9 @@ def check_plan_against_reference(plan, case: Case, device: torch.device) -> None
     g = torch.Generator().manual_seed(9)
     grad_out = torch.randn(out.shape, generator=g, dtype=torch.float64)
     grad_last = torch.randn(last.shape, generator=g, dtype=torch.float64) if case.last else None
-    got = warp.backward(grad_out.to(device), None if grad_last is None else grad_last.to(device), *on_device, saved,
-                        plan)
+    with uninitialised_memory_as_nan():  # an output entry the kernels miss would show as NaN
+        got = warp.backward(grad_out.to(device), None if grad_last is None else grad_last.to(device), *on_device,
+                            saved, plan)
     ref = reference.backward(grad_out, grad_last, *args, ref_saved)
     for name, a, b in zip(("du", "ddelta", "dA", "dB", "dC", "dD", "dz", "ddelta_bias"), got, ref):
         assert (a is None) == (b is None), name

@@ -1200,16 +1200,17 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
 
 def _gradient_sums(u: torch.Tensor, B: torch.Tensor, n: int, ks: Any, rows: int, parallel: bool
                    ) -> tuple[torch.Tensor, ...]:
-    """The backward's summed outputs: dB, dC as (batch, groups, L, N) rows (per-warp slices of them where the
-    chunk-parallel launch stores partials: nothing to zero), and dA (batch, dim, rows, N), dD, ddelta_bias
-    (batch, dim, rows) per chunk row, zeroed (the kernels add into them)."""
+    """The backward's summed outputs: dB, dC as (batch, groups, L, N) rows, zeroed (the kernels add into them), or
+    per-warp slices of them where the chunk-parallel launch stores partials (nothing to zero); and dA (batch, dim,
+    rows, N), dD, ddelta_bias (batch, dim, rows) per chunk row, uninitialised (every kernel stores each of their
+    entries once: no fill launches)."""
     batch, dim, length = u.shape
     groups = B.shape[1]
     if ks.partials and parallel:
         dBt, dCt = (u.new_empty(_warp_slices(u, B, ks.split), batch, groups, length, n) for _ in range(2))
     else:
         dBt, dCt = (u.new_zeros(batch, groups, length, n) for _ in range(2))
-    return dBt, dCt, u.new_zeros(batch, dim, rows, n), u.new_zeros(batch, dim, rows), u.new_zeros(batch, dim, rows)
+    return dBt, dCt, u.new_empty(batch, dim, rows, n), u.new_empty(batch, dim, rows), u.new_empty(batch, dim, rows)
 
 
 def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
