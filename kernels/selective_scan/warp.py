@@ -1046,8 +1046,11 @@ def _span(t: torch.Tensor) -> Any:
 
 def _strides_table(like: torch.Tensor, tensors: dict[int, torch.Tensor | None]) -> Any:
     """The (8,) vec3i strides table of a launch: row ``slot`` = tensors[slot].stride() (u's where absent)."""
-    rows = tuple((tensors.get(slot) if tensors.get(slot) is not None else like).stride() for slot in range(8))
-    return _device_strides(rows, like.device)[1]
+    rows = [like.stride()] * 8
+    for slot, tensor in tensors.items():
+        if tensor is not None:
+            rows[slot] = tensor.stride()
+    return _device_strides(tuple(rows), like.device)[1]
 
 
 @functools.lru_cache(maxsize=64)
