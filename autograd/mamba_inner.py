@@ -31,12 +31,14 @@ def _causal_conv_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor 
 def _scan_inputs(xz: torch.Tensor, conv_weight: torch.Tensor, conv_bias: torch.Tensor | None,
                  x_proj_weight: torch.Tensor, dt_proj_weight: torch.Tensor, d_state: int
                  ) -> tuple[torch.Tensor, ...]:
-    """xz (batch, L, 2 d) -> the scan's per-step inputs as (batch, ·, L) views: u, delta, B, C (4-D), z."""
+    """xz (batch, L, 2 d) -> the scan's per-step inputs as (batch, ·, L) views: u, delta, B, C (4-D, time-major), z."""
     x, z = xz.chunk(2, dim=-1)
     u = _causal_conv_silu(x, conv_weight, conv_bias)
     dt, B, C = (u @ x_proj_weight.t()).split([dt_proj_weight.shape[1], d_state, d_state], dim=-1)
     delta = dt @ dt_proj_weight.t()  # the dt_proj bias is the scan's delta_bias
-    B, C = (t.transpose(1, 2).unsqueeze(1).contiguous() for t in (B, C))
+    # B, C as (batch, 1, N, L) views of contiguous (batch, 1, L, N) rows: the layout the kernels read them in (the
+    # Warp and Taichi backends transpose B and C to rows; this way that transpose is free, one copy a call fewer)
+    B, C = (t.unsqueeze(1).contiguous().transpose(2, 3) for t in (B, C))
     return u.transpose(1, 2), delta.transpose(1, 2), B, C, z.transpose(1, 2)
 
 
