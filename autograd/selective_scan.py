@@ -16,9 +16,9 @@ _OP = "selective_scan"
 
 
 class SelectiveScanFn(torch.autograd.Function):
-    """Inputs already checked, in the compute dtype, B and C 4-D (batch, groups, N, L). u, delta, z (and the
-    output gradient) keep their strides: backends take any layout (the Warp CUDA schedule reads time-major
-    views, transposed (batch, L, dim) tensors, in place and coalesced)."""
+    """Inputs already checked, in the compute dtype, B and C 4-D (batch, groups, N, L), contiguous or time-major.
+    u, delta, z (and the output gradient) keep their strides: backends take any layout (the Warp CUDA schedule reads
+    time-major views, transposed (batch, L, dim) tensors, in place and coalesced)."""
 
     @staticmethod
     def forward(ctx, u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
@@ -62,6 +62,15 @@ def _check_bc(name: str, value: object, batch: int, dim: int, n: int, length: in
 def _as(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``t.to(dtype)``, without the call where it is already of ``dtype`` (a tenth of the host time)."""
     return t if t.dtype == dtype else t.to(dtype)
+
+
+def _rows_layout(t: torch.Tensor) -> torch.Tensor:
+    """B or C (batch, groups, N, L) as given where contiguous, or time-major (a transposed contiguous (batch, groups,
+    L, N) tensor: the rows the kernels read, so that their transpose to rows is free); else copied time-major (one copy,
+    not a contiguous one and then the kernels' transpose)."""
+    if t.is_contiguous() or t.transpose(-1, -2).is_contiguous():
+        return t
+    return t.transpose(-1, -2).contiguous().transpose(-1, -2)
 
 
 def _check_flag(name: str, value: object) -> bool:
@@ -108,8 +117,9 @@ def selective_scan_fn(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: 
     name = current_backend(backend)
 
     compute = torch.float64 if any(t.dtype == torch.float64 for _, t in present) else torch.float32
-    per_step = ("u", "delta", "z")  # any strides; the small per-channel and B/C tensors contiguous
-    args = [None if t is None else _as(t, compute) if name in per_step else _as(t, compute).contiguous()
+    per_step = ("u", "delta", "z")  # any strides; B/C contiguous or time-major (_rows_layout); the rest contiguous
+    args = [None if t is None else _as(t, compute) if name in per_step else
+            _rows_layout(_as(t, compute)) if name in ("B", "C") else _as(t, compute).contiguous()
             for name, t in named]
     result = SelectiveScanFn.apply(*args, delta_softplus, return_last_state, name)
     if return_last_state:

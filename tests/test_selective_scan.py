@@ -285,6 +285,56 @@ def test_strided_inputs_match_contiguous(backend_name, case, device):
         assert rel_err(leaves[name].grad, ref) < 5e-5, name
 
 
+def rows_major(x: torch.Tensor, gap: int = 0) -> torch.Tensor:
+    """B or C (..., N, L) as a transposed (..., L, N + gap) tensor's first N columns (gap 0: time-major, the rows the
+    kernels read; gap > 0: not dense, as a split of x_proj's output is)."""
+    n = x.shape[-2]
+    store = torch.full((*x.shape[:-2], x.shape[-1], n + gap), float("nan"), dtype=x.dtype, device=x.device)
+    store[..., :n] = x.transpose(-1, -2)
+    return store[..., :n].transpose(-1, -2)
+
+
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+@pytest.mark.parametrize("gap", [0, 3])
+@pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(7, 4, bias=False)], ids=str)
+def test_time_major_and_gapped_b_c_match_contiguous(backend_name, gap, case, device):
+    """B and C as time-major views (gap 0) or non-dense slices (gap 3): the output and every gradient as with
+    contiguous B and C."""
+    inputs = make_inputs(case, device=device)
+    out, last, grads = outputs_and_grads(inputs, case, "reference")
+    strided = dict(inputs, B=rows_major(inputs["B"], gap), C=rows_major(inputs["C"], gap))
+    leaves = {k: (v.detach().requires_grad_() if v is not None else None) for k, v in strided.items()}  # strides kept
+    assert leaves["B"].stride() == strided["B"].stride()
+    result = run(leaves, case, backend_name)
+    got_out, got_last = result if case.last else (result, None)
+    assert rel_err(got_out, out) < 1e-5
+    if case.last:
+        assert rel_err(got_last, last) < 1e-5
+    g = torch.Generator().manual_seed(1)  # the seed outputs_and_grads weighs the output with
+    loss = (got_out * torch.randn(got_out.shape, generator=g, dtype=got_out.dtype).to(device)).sum()
+    if case.last:
+        loss = loss + (got_last * torch.randn(got_last.shape, generator=g, dtype=got_last.dtype).to(device)).sum()
+    loss.backward()
+    for name, ref in grads.items():
+        assert rel_err(leaves[name].grad, ref) < 5e-5, name
+
+
+def test_time_major_b_reaches_the_warp_kernels_without_a_copy():
+    """A time-major B passes ``selective_scan_fn``'s layout step as is, and the Warp backend's rows of it are its
+    own storage; a gapped one is copied once, time-major."""
+    from unilion.autograd.selective_scan import _rows_layout
+    from unilion.kernels.selective_scan import warp
+
+    B = rows_major(torch.randn(2, 1, 16, 40))
+    assert _rows_layout(B) is B
+    assert warp._transposed_rows(B).data_ptr() == B.data_ptr()
+    gapped = rows_major(torch.randn(2, 1, 16, 40), gap=3)
+    copied = _rows_layout(gapped)
+    assert torch.equal(copied, gapped) and copied.transpose(-1, -2).is_contiguous()
+    contiguous = torch.randn(2, 1, 16, 40)
+    assert _rows_layout(contiguous) is contiguous
+
+
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, D=False)], ids=str)
 def test_warp_chunk_parallel_schedule_reads_strided_arrays_in_place(case):
     """The chunk-parallel schedule on time-major and gapped arrays, run on the CPU: output (laid out as u) and
