@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
@@ -269,17 +269,28 @@ def test_strided_inputs_match_contiguous(backend_name, case, device):
     out, last, grads = outputs_and_grads(inputs, case, "reference")
     strided = dict(inputs, u=time_major(inputs["u"]), delta=time_major(inputs["delta"]),
                    z=time_major(inputs["z"], gap=5) if case.z else None)
+    assert_strided_run_matches(strided, (out, last, grads), case, backend_name, weight_layout=time_major)
+
+
+def assert_strided_run_matches(strided: dict, expected: tuple, case: Case, backend: str,
+                               weight_layout: Callable[[torch.Tensor], torch.Tensor] = lambda w: w) -> None:
+    """``strided`` inputs (their strides kept on the leaves) give ``outputs_and_grads``' (out, last, grads) of the
+    same values contiguous; the output's weight (the output gradient) laid out by ``weight_layout``."""
+    out, last, grads = expected
     leaves = {k: (v.detach().requires_grad_() if v is not None else None) for k, v in strided.items()}
-    result = run(leaves, case, backend_name)
+    for name, leaf in leaves.items():
+        assert leaf is None or leaf.stride() == strided[name].stride(), name
+    result = run(leaves, case, backend)
     got_out, got_last = result if case.last else (result, None)
     assert rel_err(got_out, out) < 1e-5
     if case.last:
         assert rel_err(got_last, last) < 1e-5
     g = torch.Generator().manual_seed(1)  # the seed outputs_and_grads weighs the output with
-    weight = torch.randn(got_out.shape, generator=g, dtype=got_out.dtype).to(device)
-    loss = (got_out * time_major(weight)).sum()
+    weight = torch.randn(got_out.shape, generator=g, dtype=got_out.dtype).to(got_out.device)
+    loss = (got_out * weight_layout(weight)).sum()
     if case.last:
-        loss = loss + (got_last * torch.randn(got_last.shape, generator=g, dtype=got_last.dtype).to(device)).sum()
+        last_weight = torch.randn(got_last.shape, generator=g, dtype=got_last.dtype).to(got_out.device)
+        loss = loss + (got_last * last_weight).sum()
     loss.backward()
     for name, ref in grads.items():
         assert rel_err(leaves[name].grad, ref) < 5e-5, name
@@ -303,20 +314,7 @@ def test_time_major_and_gapped_b_c_match_contiguous(backend_name, gap, case, dev
     inputs = make_inputs(case, device=device)
     out, last, grads = outputs_and_grads(inputs, case, "reference")
     strided = dict(inputs, B=rows_major(inputs["B"], gap), C=rows_major(inputs["C"], gap))
-    leaves = {k: (v.detach().requires_grad_() if v is not None else None) for k, v in strided.items()}  # strides kept
-    assert leaves["B"].stride() == strided["B"].stride()
-    result = run(leaves, case, backend_name)
-    got_out, got_last = result if case.last else (result, None)
-    assert rel_err(got_out, out) < 1e-5
-    if case.last:
-        assert rel_err(got_last, last) < 1e-5
-    g = torch.Generator().manual_seed(1)  # the seed outputs_and_grads weighs the output with
-    loss = (got_out * torch.randn(got_out.shape, generator=g, dtype=got_out.dtype).to(device)).sum()
-    if case.last:
-        loss = loss + (got_last * torch.randn(got_last.shape, generator=g, dtype=got_last.dtype).to(device)).sum()
-    loss.backward()
-    for name, ref in grads.items():
-        assert rel_err(leaves[name].grad, ref) < 5e-5, name
+    assert_strided_run_matches(strided, (out, last, grads), case, backend_name)
 
 
 def test_time_major_b_reaches_the_warp_kernels_without_a_copy():
