@@ -490,14 +490,20 @@ def test_bad_arguments_raise_naming_the_argument(name, override, error):
 
 @pytest.mark.parametrize("shape", [(2, 4, 0), (0, 4, 5)])
 def test_empty_sequence_or_batch(backend, shape):
+    """Empty outputs; the per-channel gradients are zeros (their buffers allocated as NaN: none left unwritten)."""
     b, d, length = shape
     u = torch.randn(b, d, length, requires_grad=True)
-    y, last = selective_scan_fn(u, torch.randn(b, d, length), -torch.rand(d, 3), torch.randn(b, 3, length),
-                                torch.randn(b, 3, length), torch.ones(d), torch.randn(b, d, length), torch.zeros(d),
-                                True, True, backend=backend)
-    assert y.shape == shape and last.shape == (b, d, 3) and not last.any()
-    y.sum().backward()
+    A = (-torch.rand(d, 3)).requires_grad_()
+    D, bias = torch.ones(d, requires_grad=True), torch.zeros(d, requires_grad=True)
+    with uninitialised_memory_as_nan():
+        y, last = selective_scan_fn(u, torch.randn(b, d, length), A, torch.randn(b, 3, length),
+                                    torch.randn(b, 3, length), D, torch.randn(b, d, length), bias,
+                                    True, True, backend=backend)
+        assert y.shape == shape and last.shape == (b, d, 3) and not last.any()
+        y.sum().backward()
     assert u.grad.shape == shape
+    for name, leaf in (("A", A), ("D", D), ("delta_bias", bias)):
+        assert torch.equal(leaf.grad, torch.zeros_like(leaf)), name
 
 
 def test_backward_register_cap_reaches_the_cuda_kernel():
