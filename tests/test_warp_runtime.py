@@ -109,8 +109,7 @@ def test_flat_array_is_the_flat_views_descriptor(case):
                                                                                      (width, 1))
     want = warp_runtime.kernel_array(flat, dtype)
     assert (got.data, got.ndim, got._wp_type) == (want.data, want.ndim, want._wp_type)
-    assert list(got.shape)[:got.ndim] == list(want.shape)[:want.ndim]
-    assert list(got.strides)[:got.ndim] == list(want.strides)[:want.ndim]
+    assert bytes(got) == bytes(want)  # every field, the unused shape / stride slots and flags included
 
 
 def test_flat_array_rejects_strided_tensors():
@@ -134,7 +133,14 @@ def test_span_array_is_the_spanning_views_descriptor(case):
     want = warp_runtime.kernel_array(torch.as_strided(tensor, (span,), (1,), tensor.storage_offset()))
     got = warp_runtime.span_array(tensor)
     assert (got.data, got.ndim, got._wp_type) == (want.data, want.ndim, want._wp_type)
-    assert list(got.shape)[:1] == list(want.shape)[:1] and list(got.strides)[:1] == list(want.strides)[:1]
+    assert bytes(got) == bytes(want)
+
+
+def test_one_dimensional_descriptor_rejects_what_int32_cannot_hold():
+    with pytest.raises(ValueError, match="int32"):
+        warp_runtime._flat_descriptor(torch.zeros(1), 2 ** 31, 4, None)
+    with pytest.raises(ValueError, match="int32"):
+        warp_runtime._flat_descriptor(torch.zeros(1), 1, 2 ** 31, None)
 
 
 def test_reinterpreted_array_rejects_other_bytes():
