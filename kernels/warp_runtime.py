@@ -121,6 +121,14 @@ def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list
 _ONE_DIMENSIONAL = struct.Struct("<QQi12xi12xHH4x")
 
 
+@functools.cache
+def _packs_one_dimensional() -> bool:
+    """Whether this Warp's ``array_t`` has the layout ``_ONE_DIMENSIONAL`` packs (checked once against a descriptor
+    built field by field; ``_flat_descriptor`` builds field by field otherwise)."""
+    probe = torch.zeros(3)
+    return bytes(_descriptor(probe, (3,), [4], None)) == _ONE_DIMENSIONAL.pack(probe.data_ptr(), 0, 3, 4, 1, 0)
+
+
 def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dtype: Any) -> Any:
     """``_descriptor(tensor, (count,), [byte_stride], warp_dtype)``, packed in one step. ValueError where ``count``
     or ``byte_stride`` does not fit Warp's int32 shape and stride fields."""
@@ -129,6 +137,8 @@ def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dt
     except struct.error:
         raise ValueError(f"tensor: {count} elements of {byte_stride} bytes do not fit a Warp array's int32 shape and "
                          f"byte strides") from None
+    if not _packs_one_dimensional():
+        return _descriptor(tensor, (count,), [byte_stride], warp_dtype)
     descriptor = _descriptor_type().from_buffer_copy(packed)
     descriptor._tensor = tensor
     descriptor._wp_type = (warp_dtype, 1)

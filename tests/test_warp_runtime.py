@@ -136,6 +136,12 @@ def test_span_array_is_the_spanning_views_descriptor(case):
     assert bytes(got) == bytes(want)
 
 
+def test_one_dimensional_descriptors_are_packed_on_this_warp():
+    """The packed layout matches this Warp's ``array_t`` (else every 1-D descriptor is built field by field)."""
+    warp_runtime.warp()
+    assert warp_runtime._packs_one_dimensional()
+
+
 def test_one_dimensional_descriptor_rejects_what_int32_cannot_hold():
     with pytest.raises(ValueError, match="int32"):
         warp_runtime._flat_descriptor(torch.zeros(1), 2 ** 31, 4, None)
