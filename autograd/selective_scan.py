@@ -117,10 +117,14 @@ def selective_scan_fn(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: 
     name = current_backend(backend)
 
     compute = torch.float64 if any(t.dtype == torch.float64 for _, t in present) else torch.float32
-    per_step = ("u", "delta", "z")  # any strides; B/C contiguous or time-major (_rows_layout); the rest contiguous
-    args = [None if t is None else _as(t, compute) if name in per_step else
-            _rows_layout(_as(t, compute)) if name in ("B", "C") else _as(t, compute).contiguous()
-            for name, t in named]
+    def prepared(name: str, t: torch.Tensor) -> torch.Tensor:
+        """In the compute dtype: u, delta, z with any strides; B, C contiguous or time-major; the rest contiguous."""
+        t = _as(t, compute)
+        if name in ("u", "delta", "z"):
+            return t
+        return _rows_layout(t) if name in ("B", "C") else t.contiguous()
+
+    args = [None if t is None else prepared(name, t) for name, t in named]
     result = SelectiveScanFn.apply(*args, delta_softplus, return_last_state, name)
     if return_last_state:
         out, last = result

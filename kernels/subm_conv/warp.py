@@ -137,11 +137,10 @@ def neighbors(coords: torch.Tensor, spatial_shape: Int3, kernel_size: Int3, dila
     capacity = table_capacity(n)
     # One fill for the hash table (int64 [capacity], empty = -1), the slot owners (int32 [capacity], viewed from
     # capacity / 2 int64 words of -1), the duplicate count (zeroed by the insert) and slot_of (written whole).
-    scratch = torch.full((capacity + capacity // 2 + 1 + n,), -1, dtype=torch.int64, device=device)
-    table = scratch[:capacity]
-    owner = scratch[capacity:capacity + capacity // 2].view(torch.int32)
-    duplicates = scratch[capacity + capacity // 2:capacity + capacity // 2 + 1]
-    slot_of = scratch[capacity + capacity // 2 + 1:]
+    owners_end = capacity + capacity // 2
+    scratch = torch.full((owners_end + 1 + n,), -1, dtype=torch.int64, device=device)
+    table, owner = scratch[:capacity], scratch[capacity:owners_end].view(torch.int32)
+    duplicates, slot_of = scratch[owners_end:owners_end + 1], scratch[owners_end + 1:]
     wc.launch(insert_voxels, n, [wc.karg(coords), wc.vector(wp.vec3l, x_size, y_size, z_size), wc.karg(table),
                                  capacity - 1, num_offsets // 2, wc.karg(slot_of), wc.karg(owner), wc.karg(table_out),
                                  wc.karg(duplicates)], coords)
