@@ -57,9 +57,11 @@ class MambaInnerFn(torch.autograd.Function):
         needs_grad = any(ctx.needs_input_grad[:8])
         # detached: kernels get plain tensors (Taichi would otherwise probe .grad of a non-leaf)
         A, D, delta_bias = (None if t is None else t.detach() for t in (A, D, delta_bias))
-        out, _, states = kernel(_OP, "forward", backend)(u, delta, A, B, C, D, z, delta_bias, delta_softplus,
-                                                         needs_grad)
+        out, _, saved = kernel(_OP, "forward", backend)(u, delta, A, B, C, D, z, delta_bias, delta_softplus,
+                                                        needs_grad)
         ctx.flags = (delta_softplus, reverse, backend)
+        # the chunk states alone (the backward recomputes B and C, time-major, from xz: their rows cost no copy)
+        states = saved[0] if saved else None
         ctx.save_for_backward(xz, conv_weight, conv_bias, x_proj_weight, dt_proj_weight, A, D, delta_bias, states)
         y = out.transpose(1, 2)  # (batch, L, d)
         return y.flip(1) if reverse else y
@@ -78,7 +80,8 @@ class MambaInnerFn(torch.autograd.Function):
         grad_y = grad_y.flip(1) if reverse else grad_y
         du, ddelta, dA, dB, dC, dD, dz, dbias = kernel(_OP, "backward", backend)(
             grad_y.detach().transpose(1, 2), None, *(t.detach() for t in (u, delta)), A,
-            *(t.detach() for t in (B, C)), D, z.detach(), delta_bias, delta_softplus, states)
+            *(t.detach() for t in (B, C)), D, z.detach(), delta_bias, delta_softplus,
+            None if states is None else (states,))
         pairs = [(t, g) for t, g in zip((u, delta, B, C, z), (du, ddelta, dB, dC, dz)) if t.requires_grad]
         if pairs:
             torch.autograd.backward([t for t, _ in pairs], [g for _, g in pairs])

@@ -18,7 +18,8 @@ _OP = "selective_scan"
 class SelectiveScanFn(torch.autograd.Function):
     """Inputs already checked, in the compute dtype, B and C 4-D (batch, groups, N, L), contiguous or time-major.
     u, delta, z (and the output gradient) keep their strides: backends take any layout (the Warp CUDA schedule reads
-    time-major views, transposed (batch, L, dim) tensors, in place and coalesced)."""
+    time-major views, transposed (batch, L, dim) tensors, in place and coalesced). A backend's forward returns what
+    its backward takes back as a tuple of tensors (or None), saved with the inputs."""
 
     @staticmethod
     def forward(ctx, u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
@@ -28,18 +29,18 @@ class SelectiveScanFn(torch.autograd.Function):
         plain = kernel_inputs(backend, u, delta, A, B, C, D, z, delta_bias)
         out, last, saved = kernel(_OP, "forward", backend)(*plain, delta_softplus, needs_grad)
         ctx.delta_softplus, ctx.backend = delta_softplus, backend
-        ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, saved)
+        ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, *(saved or ()))
         ctx.set_materialize_grads(False)
         return (out, last) if return_last_state else out
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor | None, grad_last: torch.Tensor | None = None):
-        u, delta, A, B, C, D, z, delta_bias, saved = kernel_inputs(ctx.backend, *ctx.saved_tensors)
+        u, delta, A, B, C, D, z, delta_bias, *saved = kernel_inputs(ctx.backend, *ctx.saved_tensors)
         grad_out, grad_last = kernel_inputs(ctx.backend, grad_out, grad_last)
         grad_out = torch.zeros_like(u) if grad_out is None else grad_out
         grad_last = None if grad_last is None else grad_last.contiguous()
         grads = kernel(_OP, "backward", ctx.backend)(grad_out, grad_last, u, delta, A, B, C, D, z, delta_bias,
-                                                     ctx.delta_softplus, saved)
+                                                     ctx.delta_softplus, saved or None)
         return (*grads, None, None, None)
 
 

@@ -236,7 +236,7 @@ def check_plan_against_reference(plan, case: Case, device: torch.device) -> None
     on_device = tuple(t.to(device) if isinstance(t, torch.Tensor) else t for t in args)
     out, last, saved = warp.forward(*on_device, True, plan)
     ref_out, ref_last, ref_saved = reference.forward(*args, True)
-    assert saved.shape == (case.batch, case.dim, math.ceil(case.length / plan.chunk), case.n)
+    assert saved.states.shape == (case.batch, case.dim, math.ceil(case.length / plan.chunk), case.n)
     assert rel_err(out.cpu(), ref_out) < 1e-12 and rel_err(last.cpu(), ref_last) < 1e-12
     g = torch.Generator().manual_seed(9)
     grad_out = torch.randn(out.shape, generator=g, dtype=torch.float64)
@@ -430,8 +430,11 @@ def test_backward_keeps_only_chunk_states(backend_name):
     B, C = x["B"].unsqueeze(1), x["C"].unsqueeze(1)
     out, last, saved = kernel("selective_scan", "forward", backend_name)(
         x["u"], x["delta"], x["A"], B, C, x["D"], x["z"], x["delta_bias"], True, True)
-    chunks = saved.shape[2]
-    assert saved.shape == (2, 3, chunks, 4) and chunks == math.ceil(300 / 64)
+    states, *rows = saved
+    chunks = states.shape[2]
+    assert states.shape == (2, 3, chunks, 4) and chunks == math.ceil(300 / 64)
+    # beyond the states, at most B and C again (the rows a backend reads): O(batch * N * L), never per channel
+    assert len(rows) <= 2 and all(r.numel() == B.numel() for r in rows)
     _, _, none_saved = kernel("selective_scan", "forward", backend_name)(
         x["u"], x["delta"], x["A"], B, C, x["D"], x["z"], x["delta_bias"], True, False)
     assert none_saved is None

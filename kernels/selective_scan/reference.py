@@ -52,7 +52,7 @@ def scan(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
 
 def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, save_for_backward: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+            delta_softplus: bool, save_for_backward: bool) -> tuple[torch.Tensor, torch.Tensor, None]:
     """-> (out, last_state, saved). The reference keeps nothing (``saved`` is None): backward recomputes."""
     with torch.no_grad():
         out, last = scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
@@ -61,7 +61,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
 
 def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
              A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None,
-             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None
+             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: None
              ) -> tuple[torch.Tensor | None, ...]:
     """Gradients by autograd through ``scan``: (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias) in the input shapes
     (None for inputs that are None)."""

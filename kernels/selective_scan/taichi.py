@@ -11,6 +11,7 @@ afterwards. On CUDA the scratch rows are per channel and dB/dC accumulate with a
 
 # No ``from __future__ import annotations``: Taichi reads kernel annotations as objects.
 
+from collections.abc import Sequence
 from typing import Any
 
 import taichi as ti
@@ -232,8 +233,10 @@ def _contiguous(*tensors: torch.Tensor | None) -> tuple[torch.Tensor | None, ...
 
 def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, save_for_backward: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, L/CHUNK, N) or None)."""
+            delta_softplus: bool, save_for_backward: bool
+            ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor] | None]:
+    """-> (out (batch, dim, L), last state (batch, dim, N), (chunk start states (batch, dim, L/CHUNK, N),) or
+    None)."""
     u, delta, z = _contiguous(u, delta, z)
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
@@ -242,25 +245,25 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     nchunks = -(-length // CHUNK)
     states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
     if batch * dim == 0:
-        return out, last, states if save_for_backward else None
+        return out, last, (states,) if save_for_backward else None
     with taichi_runtime.on_device(u):
         A_, Bt, Ct, D_, z_, bias = _inputs(u, A, B, C, D, z, delta_bias)
         _forward(n, _dtype(u), batch, dim, length, dim // groups, groups, int(delta_softplus), int(z is not None),
                  int(save_for_backward), u.reshape(-1), delta.reshape(-1), A_, Bt, Ct, D_, z_, bias,
                  out.reshape(-1), last.reshape(-1, n), states.reshape(-1, n))
-    return out, last, states if save_for_backward else None
+    return out, last, (states,) if save_for_backward else None
 
 
 def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
              A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None,
-             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None
+             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: Sequence[torch.Tensor] | None
              ) -> tuple[torch.Tensor | None, ...]:
-    """-> (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias), None where the input is None."""
+    """-> (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias), None where the input is None. ``saved``: ``forward``'s
+    (chunk start states,), None to recompute it."""
     u, delta, z, grad_out = _contiguous(u, delta, z, grad_out)
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
-    if saved is None:
-        saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True)[2]
+    (states,) = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True)[2] if saved is None else saved
     du = torch.empty_like(u)
     ddelta = torch.empty_like(u)
     dz = torch.empty_like(u) if z is not None else u.new_empty(1)
@@ -283,7 +286,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
             A_, Bt, Ct, D_, z_, bias = _inputs(u, A, B, C, D, z, delta_bias)
             _backward(n, _dtype(u), cuda, batch, dim, length, dim // groups, groups, int(delta_softplus),
                       int(z is not None), int(grad_last is not None), u.reshape(-1), delta.reshape(-1), A_, Bt, Ct,
-                      D_, z_, bias, saved.reshape(-1, n), grad_out.contiguous().reshape(-1), dlast, hs, decays, dts,
+                      D_, z_, bias, states.reshape(-1, n), grad_out.contiguous().reshape(-1), dlast, hs, decays, dts,
                       du.reshape(-1), ddelta.reshape(-1), dz.reshape(-1), dBt, dCt, dA_rows.reshape(-1, n),
                       dD_rows.reshape(-1), dbias_rows.reshape(-1))
     dBt = dBt.sum(0).view(batch, groups, length, n)

@@ -42,7 +42,8 @@ rows of N-vectors; D, delta_bias (dim,).
 import dataclasses
 import functools
 import types
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import torch
 
@@ -1086,6 +1087,21 @@ def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
     return torch.empty_like(t, memory_format=torch.contiguous_format)
 
 
+class Saved(NamedTuple):
+    """What ``forward`` keeps for ``backward``: the chunk start states (batch, dim, chunks, N), and B and C as the
+    contiguous (batch, groups, L, N) rows the kernels read (copies made by the forward, or views of B and C given
+    time-major), so that the backward copies neither again. Rows left out (None) are made from B and C anew."""
+
+    states: torch.Tensor
+    b_rows: torch.Tensor | None = None
+    c_rows: torch.Tensor | None = None
+
+    def rows(self, B: torch.Tensor, C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B rows, C rows): the kept ones, else made from ``B`` / ``C``."""
+        return (_transposed_rows(B) if self.b_rows is None else self.b_rows,
+                _transposed_rows(C) if self.c_rows is None else self.c_rows)
+
+
 def _per_step(t: torch.Tensor | None, plan: Plan) -> torch.Tensor | None:
     """A per-step (batch, dim, L) input as the kernels take it: any strides under the chunk-parallel schedule,
     contiguous under the sequential one."""
@@ -1129,13 +1145,14 @@ def _transposed_rows(x: torch.Tensor) -> torch.Tensor:
 
 def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, plan: Plan
+            delta_softplus: bool, plan: Plan, saved: Saved | None = None
             ) -> tuple[Any, list[int], list[Any], tuple[torch.Tensor, torch.Tensor]]:
     """Kernels, size/flag arguments and input arrays shared by the forward and backward launches, and B, C
-    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays)."""
+    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays; ``saved``'s where
+    given)."""
     ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
     zeros = u.new_zeros(u.shape[1]) if D is None or delta_bias is None else None  # a launch saved when both given
-    bt, ct = _transposed_rows(B), _transposed_rows(C)
+    bt, ct = (_transposed_rows(B), _transposed_rows(C)) if saved is None else saved.rows(B, C)
     arrays = [_span(u), _span(delta), _rows(A, ks.vec), _rows(bt, ks.vec), _rows(ct, ks.vec),
               _flat(zeros if D is None else D), _span(u if z is None else z),
               _flat(zeros if delta_bias is None else delta_bias)]
@@ -1158,8 +1175,8 @@ def _carry(ks: Any, u: torch.Tensor, A: torch.Tensor, local: torch.Tensor, dt_su
 def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
             delta_softplus: bool, save_for_backward: bool, plan: Plan | None = None
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """-> (out (batch, dim, L), last state (batch, dim, N), chunk start states (batch, dim, chunks, N) or None).
+            ) -> tuple[torch.Tensor, torch.Tensor, Saved | None]:
+    """-> (out (batch, dim, L), last state (batch, dim, N), what ``backward`` takes back (``Saved``) or None).
 
     Inputs as in ``reference`` (float32 or float64, B/C 4-D). u, delta, z may have any strides: the
     chunk-parallel schedule (CUDA) reads them in place (time-major ones, i.e. transposed (batch, L, dim)
@@ -1184,21 +1201,22 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                             [*sizes, *head, bias_flat, _rows(ends, ks.vec), _flat(dt_sums),
                              _strides_table(u, {U: u, DELTA: delta})], like=u)  # the rows chunk_ends reads
         out, strides = _forward_output(u, delta, z)
-        arrays = [*head, _rows(_transposed_rows(C), ks.vec), _flat(zeros if D is None else D),
-                  _span(u if z is None else z), bias_flat]
+        ct = _transposed_rows(C)
+        arrays = [*head, _rows(ct, ks.vec), _flat(zeros if D is None else D), _span(u if z is None else z),
+                  bias_flat]
         last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, 0, 1, *arrays, _span(out), _rows(last, ks.vec), _rows(states, ks.vec), strides], u)
     else:
-        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+        ks, sizes, arrays, (bt, ct) = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
         out, strides = _forward_output(u, delta, z)
         last = u.new_zeros(batch, dim, n)
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
         _launch(ks.forward, channels, dim // B.shape[1],
                 [*sizes, int(save_for_backward), 0, *arrays, _span(out), _rows(last, ks.vec),
                  _rows(states, ks.vec), strides], u)
-    return out, last, states if save_for_backward else None
+    return out, last, Saved(states, bt, ct) if save_for_backward else None
 
 
 def _gradient_sums(u: torch.Tensor, B: torch.Tensor, n: int, ks: Any, rows: int, parallel: bool
@@ -1218,25 +1236,27 @@ def _gradient_sums(u: torch.Tensor, B: torch.Tensor, n: int, ks: Any, rows: int,
 
 def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
              A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None,
-             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: torch.Tensor | None,
+             delta_bias: torch.Tensor | None, delta_softplus: bool, saved: Sequence[torch.Tensor] | None,
              plan: Plan | None = None) -> tuple[torch.Tensor | None, ...]:
     """-> (du, ddelta, dA, dB, dC, dD, dz, ddelta_bias), None where the input is None.
 
-    ``saved``: the chunk states from ``forward`` (same ``plan``); ``grad_last``: gradient of the last
-    state, or None."""
+    ``saved``: ``forward``'s ``Saved`` (or its tensors, or the states alone; same ``plan``), None to recompute it;
+    ``grad_last``: gradient of the last state, or None."""
     batch, dim, length = u.shape
     groups, n = B.shape[1], A.shape[1]
     plan = plan or Plan.for_device(u.device)
-    u, delta, z, grad_out = (_per_step(t, plan) for t in (u, delta, z, grad_out))
-    if saved is None:
-        saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
+    if not plan.parallel:
+        u, delta, z, grad_out = (_per_step(t, plan) for t in (u, delta, z, grad_out))
+    saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2] if saved is None else (
+        Saved(*saved))
+    states = saved.states
     nchunks = plan.chunks(length)
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
     if parallel_launch:
         # the first launch (chunk_carries) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
-        ct = _transposed_rows(C)
+        ct = _transposed_rows(C) if saved.c_rows is None else saved.c_rows
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
         read_strides = _strides_table(u, {DELTA: delta, Z: z, DOUT: grad_out})  # the rows chunk_carries reads
         local = u.new_empty(batch, dim, nchunks, n)
@@ -1250,7 +1270,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                              _flat(dt_sums), read_strides], like=u)
         # the host work below runs while chunk_carries does; only the arrays the chunk-parallel kernels take
         du, ddelta, dz, strides = _gradient_outputs(u, delta, z, grad_out)
-        bt = _transposed_rows(B)
+        bt = _transposed_rows(B) if saved.b_rows is None else saved.b_rows
         arrays = [_span(u), delta_span, a_rows, _rows(bt, ks.vec), ct_rows, _flat(zeros if D is None else D),
                   z_span, bias_flat]
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, nchunks, True)
@@ -1260,7 +1280,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         if plan.by_state:
             flat = [_flat(t) for t in (A, bt, ct)]
             warp_runtime.launch(ks.chunk_backward_states, channels * nchunks,
-                                [*sizes, n, arrays[0], arrays[1], *flat, arrays[5], arrays[6], arrays[7], _flat(saved),
+                                [*sizes, n, arrays[0], arrays[1], *flat, arrays[5], arrays[6], arrays[7], _flat(states),
                                  dout, _flat(carries), *spans, *sums[:2], _flat(dA_rows), *sums[2:], strides],
                                 like=u, block_dim=ks.block_dim or None)
         else:
@@ -1271,20 +1291,20 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
 
             warp_runtime.launch(ks.chunk_backward, channels * nchunks * split,
                                 [*sizes, arrays[0], arrays[1], shares(A), shares(bt), shares(ct), *arrays[5:],
-                                 shares(saved), dout, shares(carries), *spans, shares(dBt), shares(dCt), *sums[:2],
+                                 shares(states), dout, shares(carries), *spans, shares(dBt), shares(dCt), *sums[:2],
                                  shares(dA_rows), *sums[2:], strides],
                                 like=u, block_dim=ks.block_dim or None)
             if ks.partials:
                 dBt, dCt = dBt.sum(0), dCt.sum(0)
     else:
-        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
+        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan, saved)
         du, ddelta, dz, strides = _gradient_outputs(u, delta, z, grad_out)
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, 1, False)
         outputs = [_span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _flat(dBt),
                    _flat(dCt), _rows(dA_rows, ks.vec), _flat(dD_rows), _flat(dbias_rows)]
         dlast = grad_last.contiguous() if grad_last is not None else u.new_zeros(1, n)
         _launch(ks.backward, channels, dim // groups,
-                [*sizes, int(grad_last is not None), *arrays, _rows(saved, ks.vec), _span(grad_out),
+                [*sizes, int(grad_last is not None), *arrays, _rows(states, ks.vec), _span(grad_out),
                  _rows(dlast, ks.vec), *outputs, strides], u, ks.block_dim)
     return (du, ddelta, dA_rows.sum((0, 2)), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
             dD_rows.sum((0, 2)) if D is not None else None, dz if z is not None else None,
