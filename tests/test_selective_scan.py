@@ -333,6 +333,30 @@ def test_time_major_b_reaches_the_warp_kernels_without_a_copy():
     assert _rows_layout(contiguous) is contiguous
 
 
+@pytest.mark.parametrize("parallel", [False, True], ids=["sequential", "chunk-parallel"])
+def test_warp_b_c_gradients_take_their_inputs_layout(parallel):
+    """The Warp backward's dB / dC: the kernels' rows as they are (no copy) for time-major B / C, contiguous for
+    contiguous ones; the same values either way. The forward's saved rows of time-major B / C are views of them."""
+    from unilion.kernels.selective_scan import warp
+
+    case = Case(70, 4, groups=2, batch=2, dim=8)
+    x = make_inputs(case, dtype=torch.float64, seed=4)
+    plan = warp.Plan(True, 16, 4) if parallel else warp.Plan(False, 16, 4)
+    grad_out = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    grads = {}
+    for layout in ("contiguous", "time-major"):
+        B, C = (x[k].contiguous() if layout == "contiguous" else rows_major(x[k]) for k in ("B", "C"))
+        args = (x["u"], x["delta"], x["A"], B, C, x["D"], x["z"], x["delta_bias"], True)
+        saved = warp.forward(*args, True, plan)[2]
+        if layout == "time-major":
+            assert saved.b_rows.data_ptr() == B.data_ptr() and saved.c_rows.data_ptr() == C.data_ptr()
+        grads[layout] = warp.backward(grad_out, None, *args, saved, plan)[3:5]
+        for grad, given in zip(grads[layout], (B, C)):
+            assert grad.shape == given.shape and grad.stride() == given.stride(), layout
+    for a, b in zip(grads["contiguous"], grads["time-major"]):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, D=False)], ids=str)
 def test_warp_chunk_parallel_schedule_reads_strided_arrays_in_place(case):
     """The chunk-parallel schedule on time-major and gapped arrays, run on the CPU: output (laid out as u) and

@@ -1234,6 +1234,13 @@ def _gradient_sums(u: torch.Tensor, B: torch.Tensor, n: int, ks: Any, rows: int,
     return dBt, dCt, u.new_empty(batch, dim, rows, n), u.new_empty(batch, dim, rows), u.new_empty(batch, dim, rows)
 
 
+def _laid_out_as(rows: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A (batch, groups, N, L) gradient from its (batch, groups, L, N) ``rows``, laid out as ``like`` (B or C): the
+    rows' transposed view where ``like`` is time-major (as the model's B and C are), else a contiguous copy."""
+    grad = rows.transpose(-1, -2)
+    return grad if like.transpose(-1, -2).is_contiguous() else grad.contiguous()
+
+
 def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Tensor, delta: torch.Tensor,
              A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None,
              delta_bias: torch.Tensor | None, delta_softplus: bool, saved: Sequence[torch.Tensor] | None,
@@ -1306,6 +1313,6 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         _launch(ks.backward, channels, dim // groups,
                 [*sizes, int(grad_last is not None), *arrays, _rows(states, ks.vec), _span(grad_out),
                  _rows(dlast, ks.vec), *outputs, strides], u, ks.block_dim)
-    return (du, ddelta, dA_rows.sum((0, 2)), dBt.transpose(-1, -2).contiguous(), dCt.transpose(-1, -2).contiguous(),
+    return (du, ddelta, dA_rows.sum((0, 2)), _laid_out_as(dBt, B), _laid_out_as(dCt, C),
             dD_rows.sum((0, 2)) if D is not None else None, dz if z is not None else None,
             dbias_rows.sum((0, 2)) if delta_bias is not None else None)
