@@ -333,6 +333,35 @@ def test_time_major_b_reaches_the_warp_kernels_without_a_copy():
     assert _rows_layout(contiguous) is contiguous
 
 
+@pytest.mark.parametrize("backend_name", KERNEL_BACKENDS)
+def test_what_the_backward_keeps_goes_through_saved_tensor_hooks(backend_name, device):
+    """Everything the Function keeps for its backward (the inputs and the backend's saved tensors: chunk states, and
+    the Warp forward's B / C rows) goes through autograd's saved-tensor hooks, so ``save_on_cpu`` and non-reentrant
+    checkpointing can offload or drop it: here every saved tensor is packed as a copy, the originals' storage is
+    overwritten before the backward, and the gradients still match a plain run."""
+    case = Case(130, 4, groups=2, batch=2, dim=8, last=False)
+    inputs = make_inputs(case, device=device)
+    _, _, want = outputs_and_grads(inputs, case, backend_name)
+    packed: list[torch.Tensor] = []
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        copy = t.detach().clone()
+        packed.append(t)
+        return copy
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        leaves = {k: (v.clone().requires_grad_() if v is not None else None) for k, v in inputs.items()}
+        out = run(leaves, case, backend_name)
+    # u, delta, A, B, C, D, z, delta_bias, then the chunk states (and Warp's B / C rows)
+    assert len(packed) == {"warp": 11, "taichi": 9}[backend_name]
+    for t in packed[8:]:  # the backend's own: overwritten, so a backward reading the originals would be wrong
+        t.detach().fill_(float("nan"))
+    g = torch.Generator().manual_seed(1)  # the seed outputs_and_grads weighs the output with
+    (out * torch.randn(out.shape, generator=g, dtype=out.dtype).to(out.device)).sum().backward()
+    for name, ref in want.items():
+        assert rel_err(leaves[name].grad, ref) < 1e-6, name
+
+
 @pytest.mark.parametrize("parallel", [False, True], ids=["sequential", "chunk-parallel"])
 def test_warp_b_c_gradients_take_their_inputs_layout(parallel):
     """The Warp backward's dB / dC: the kernels' rows as they are (no copy) for time-major B / C, contiguous for
