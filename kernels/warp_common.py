@@ -247,7 +247,9 @@ def launch_concurrently(kernel: Any, launches: list[tuple[Any, list[Any]]], like
     device = warp_runtime.device_of(like)
     kernel = warp_runtime.concrete(kernel, launches[0][1])  # here: the threads would each add it, racing
     wp.load_module(kernel.module, device=device)  # compile once, before the threads race to it
-    futures = [cpu_pool().submit(wp.launch, kernel, dim=dim, inputs=inputs, device=device) for dim, inputs in launches]
+    as_ctype = warp_runtime.as_ctype
+    futures = [cpu_pool().submit(wp.launch, kernel, dim=dim, inputs=[as_ctype(a) for a in inputs], device=device)
+               for dim, inputs in launches]
     for future in futures:
         future.result()
 

@@ -129,20 +129,48 @@ def _packs_one_dimensional() -> bool:
     return bytes(_descriptor(probe, (3,), [4], None)) == _ONE_DIMENSIONAL.pack(probe.data_ptr(), 0, 3, 4, 1, 0)
 
 
-def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dtype: Any) -> Any:
-    """``_descriptor(tensor, (count,), [byte_stride], warp_dtype)``, packed in one step. ValueError where ``count``
-    or ``byte_stride`` does not fit Warp's int32 shape and stride fields."""
-    try:
-        packed = _ONE_DIMENSIONAL.pack(tensor.data_ptr(), 0, count, byte_stride, 1, 0)
-    except struct.error:
+class FlatArray(tuple):
+    """A 1-D launch array not yet packed: (tensor, data pointer, count, byte stride, (Warp dtype, 1)). A replayed
+    launch packs it straight into its own descriptor's bytes (``_ONE_DIMENSIONAL``), without the ctypes object a
+    descriptor costs to build; ``ctype()`` builds that descriptor where one is needed (``wp.launch``)."""
+
+    __slots__ = ()
+
+    @property
+    def _tensor(self) -> torch.Tensor:
+        return self[0]
+
+    @property
+    def _wp_type(self) -> tuple[Any, int]:  # what ``concrete`` resolves a generic kernel by, as a descriptor's
+        return self[4]
+
+    def ctype(self) -> Any:
+        """Warp's array descriptor of these fields (holding the tensor, as every descriptor does)."""
+        tensor, pointer, count, byte_stride, (warp_dtype, _) = self
+        if not _packs_one_dimensional():
+            return _descriptor(tensor, (count,), [byte_stride], warp_dtype)
+        descriptor = _descriptor_type().from_buffer_copy(_ONE_DIMENSIONAL.pack(pointer, 0, count, byte_stride, 1, 0))
+        descriptor._tensor = tensor
+        descriptor._wp_type = (warp_dtype, 1)
+        return descriptor
+
+
+_INT32 = range(-2 ** 31, 2 ** 31)
+_new_tuple = tuple.__new__
+
+
+def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dtype: Any) -> FlatArray:
+    """The 1-D launch array ``_descriptor(tensor, (count,), [byte_stride], warp_dtype)`` stands for, as a
+    ``FlatArray``. ValueError where ``count`` or ``byte_stride`` does not fit Warp's int32 shape and stride fields."""
+    if count not in _INT32 or byte_stride not in _INT32:
         raise ValueError(f"tensor: {count} elements of {byte_stride} bytes do not fit a Warp array's int32 shape and "
-                         f"byte strides") from None
-    if not _packs_one_dimensional():
-        return _descriptor(tensor, (count,), [byte_stride], warp_dtype)
-    descriptor = _descriptor_type().from_buffer_copy(packed)
-    descriptor._tensor = tensor
-    descriptor._wp_type = (warp_dtype, 1)
-    return descriptor
+                         f"byte strides")
+    return _new_tuple(FlatArray, (tensor, tensor.data_ptr(), count, byte_stride, (warp_dtype, 1)))
+
+
+def as_ctype(arg: Any) -> Any:
+    """A launch argument as ``wp.launch`` takes it: a ``FlatArray`` as its descriptor, anything else as it is."""
+    return arg.ctype() if type(arg) is FlatArray else arg
 
 
 def reinterpreted_array(tensor: torch.Tensor, shape: tuple[int, ...], dtype: Any) -> Any:
@@ -267,18 +295,18 @@ _replays = threading.local()  # a recorded launch is mutable state: one per thre
 
 class _Replay:
     """A recorded launch and what was last set on it: the dimensions, the positions of the kernel's array
-    arguments (fixed by its signature) and the other arguments' values (``_scalar_key``). The array arguments are
-    reset to an empty descriptor after each launch, so no tensor is kept alive."""
+    arguments (fixed by its signature), a descriptor of the replay's own per array argument (``slots``: a
+    ``FlatArray`` is packed into its bytes; any other array is set in its place for the launch and the slot put back
+    after it, so no tensor is kept alive) and the other arguments' values (``_scalar_key``)."""
 
-    __slots__ = ("command", "dim", "arrays", "scalars")
+    __slots__ = ("command", "dim", "arrays", "slots", "scalars")
 
     def __init__(self, command: Any, dim: Any, arrays: tuple[int, ...], scalars: dict[int, Any]):
         self.command, self.dim, self.arrays, self.scalars = command, dim, arrays, scalars
-
-
-@functools.cache
-def _null_descriptor() -> Any:
-    return _descriptor_type()(0, 0, 1, (0,), [0])
+        self.slots = {}
+        for i in arrays:  # the launch's parameter is the slot itself, so packing into it sets the argument
+            slot = self.slots[i] = _descriptor_type()(0, 0, 1, (0,), [0])
+            command.set_param_at_index_from_ctype(i, slot)
 
 
 def _scalar_key(arg: Any) -> Any:
@@ -303,23 +331,26 @@ def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_
     key = (kernel, like.device, block_dim)
     replay = replays.get(key)
     if replay is None:  # record: Warp packs and checks every argument once
-        command = warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), block_dim=block_dim,
-                                record_cmd=True)
+        command = warp().launch(kernel, dim=dim, inputs=[as_ctype(a) for a in inputs], device=device_of(like),
+                                block_dim=block_dim, record_cmd=True)
         is_array = warp().types.is_array
         arrays = tuple(i for i, a in enumerate(kernel.adj.args) if is_array(a.type))
         scalars = {i: _scalar_key(a) for i, a in enumerate(inputs) if i not in arrays}
         replay = replays[key] = _Replay(command, dim, arrays, scalars)
-        return replay
     command = replay.command
     if dim != replay.dim:
         command.set_dim(dim)
         replay.dim = dim
+    slots, pack = replay.slots, _ONE_DIMENSIONAL.pack_into
+    flat = _packs_one_dimensional()
     for i in replay.arrays:
         arg = inputs[i]
-        if isinstance(arg, ctypes.Structure):
+        if flat and type(arg) is FlatArray:
+            pack(slots[i], 0, arg[1], 0, arg[2], arg[3], 1, 0)
+        elif isinstance(arg, ctypes.Structure):
             command.set_param_at_index_from_ctype(i, arg)
-        else:  # a wp.array: Warp packs and checks it
-            command.set_param_at_index(i, arg)
+        else:  # a wp.array (or a FlatArray where the packed layout does not apply): Warp packs and checks it
+            command.set_param_at_index(i, as_ctype(arg))
     scalars = replay.scalars
     for i, previous in scalars.items():
         value = _scalar_key(inputs[i])
@@ -335,7 +366,8 @@ def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_d
     kernel = concrete(kernel, inputs)
     stream, block_dim = stream_of(like), block_dim or 256
     if not REPLAY_LAUNCHES or len(inputs) != len(kernel.adj.args) or _total(dim) == 0:
-        warp().launch(kernel, dim=dim, inputs=inputs, device=device_of(like), stream=stream, block_dim=block_dim)
+        warp().launch(kernel, dim=dim, inputs=[as_ctype(a) for a in inputs], device=device_of(like), stream=stream,
+                      block_dim=block_dim)
         if cuda_graphs.capturing():
             cuda_graphs.keep_alive(kernel.module.load(device_of(like), block_dim))
         return
@@ -344,10 +376,11 @@ def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_d
         cuda_graphs.keep_alive(replay.command.module_exec)
     try:
         replay.command.launch(stream)
-    finally:
-        null = _null_descriptor()
+    finally:  # the slots back where another array stood in (a packed slot holds no reference)
+        command, params, slots = replay.command, replay.command.params, replay.slots
         for i in replay.arrays:
-            replay.command.set_param_at_index_from_ctype(i, null)
+            if params[i + 1] is not slots[i]:
+                command.set_param_at_index_from_ctype(i, slots[i])
 
 
 @contextlib.contextmanager

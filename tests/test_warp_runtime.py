@@ -104,12 +104,22 @@ def test_flat_array_is_the_flat_views_descriptor(case):
         "n1_odd_stride": (torch.zeros(4, 1).as_strided((4, 1), (1, 3)), wp.types.vector(1, wp.float32), 1),
         "empty": (torch.zeros(0, 16), vec16, 16),
     }[case]
-    got = warp_runtime.flat_array(tensor, dtype)
+    arg = warp_runtime.flat_array(tensor, dtype)
     flat = tensor.reshape(-1) if not width else tensor.reshape(-1, width).as_strided((tensor.numel() // width, width),
                                                                                      (width, 1))
     want = warp_runtime.kernel_array(flat, dtype)
-    assert (got.data, got.ndim, got._wp_type) == (want.data, want.ndim, want._wp_type)
-    assert bytes(got) == bytes(want)  # every field, the unused shape / stride slots and flags included
+    assert_descriptor_bytes(arg, want)
+
+
+def assert_descriptor_bytes(arg: warp_runtime.FlatArray, want: object) -> None:
+    """A ``FlatArray`` as a descriptor, and packed into a replay's slot, equals ``want`` in every byte (the unused
+    shape / stride slots and the flags included), with the same (dtype, rank) for overload resolution."""
+    got = warp_runtime.as_ctype(arg)
+    assert (got.data, got.ndim, got._wp_type, arg._wp_type) == (want.data, want.ndim, want._wp_type, want._wp_type)
+    assert bytes(got) == bytes(want)
+    slot = warp_runtime._descriptor_type()(7, 7, 1, (9,), [9])  # stale values: every byte must be written
+    warp_runtime._ONE_DIMENSIONAL.pack_into(slot, 0, arg[1], 0, arg[2], arg[3], 1, 0)
+    assert bytes(slot) == bytes(want)
 
 
 def test_flat_array_rejects_strided_tensors():
@@ -131,9 +141,7 @@ def test_span_array_is_the_spanning_views_descriptor(case):
     }[case]
     span = 1 + sum((n - 1) * s for n, s in zip(tensor.shape, tensor.stride())) if tensor.numel() else 0
     want = warp_runtime.kernel_array(torch.as_strided(tensor, (span,), (1,), tensor.storage_offset()))
-    got = warp_runtime.span_array(tensor)
-    assert (got.data, got.ndim, got._wp_type) == (want.data, want.ndim, want._wp_type)
-    assert bytes(got) == bytes(want)
+    assert_descriptor_bytes(warp_runtime.span_array(tensor), want)
 
 
 def test_one_dimensional_descriptors_are_packed_on_this_warp():
