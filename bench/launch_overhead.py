@@ -34,12 +34,14 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
     warp_device = warp_runtime.device_of(src)
     counts = torch.randint(0, 32, (10_000,), dtype=torch.int32, device=device)
     overload = warp_runtime.concrete(gather_rows, [wc.karg(src), wc.karg(index), 1, wc.karg(out)])
-    recorded = wp.launch(overload, dim=(8, 1), inputs=[wc.karg(src), wc.karg(index), 1, wc.karg(out)],
+    as_ctype = warp_runtime.as_ctype
+    recorded = wp.launch(overload, dim=(8, 1), inputs=[as_ctype(wc.karg(t)) if isinstance(t, torch.Tensor) else t
+                                                       for t in (src, index, 1, out)],
                          device=warp_device, record_cmd=True)
 
-    def replay_with_new_arrays() -> None:  # what a cached launch of changing tensors would cost
-        recorded.set_param_at_index_from_ctype(0, wc.karg(src))
-        recorded.set_param_at_index_from_ctype(3, wc.karg(out))
+    def replay_with_new_arrays() -> None:  # what a cached launch of changing tensors would cost, Warp's own way
+        recorded.set_param_at_index_from_ctype(0, as_ctype(wc.karg(src)))
+        recorded.set_param_at_index_from_ctype(3, as_ctype(wc.karg(out)))
         recorded.launch(warp_runtime.stream_of(src))
 
     def torch_exclusive_scan() -> None:
@@ -65,7 +67,8 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
             wc.exclusive_scan(counts, total=False),
         "exclusive scan of 10,000 int32, torch.cumsum and a subtraction": torch_exclusive_scan,
         "warp_runtime.stream_of alone": lambda: warp_runtime.stream_of(src),
-        "wc.karg alone (one descriptor)": lambda: wc.karg(src),
+        "wc.karg alone (one packed launch array)": lambda: wc.karg(src),
+        "wc.karg as a ctypes descriptor (what wp.launch takes)": lambda: as_ctype(wc.karg(src)),
     }
 
 

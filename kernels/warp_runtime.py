@@ -9,7 +9,7 @@ import math
 import os
 import struct
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import torch
@@ -100,9 +100,10 @@ def kernel_array(tensor: torch.Tensor, dtype: Any = None) -> Any:
     return _descriptor(tensor, shape, [s * size for s in strides], warp_dtype)
 
 
-def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list[int], warp_dtype: Any) -> Any:
-    """Warp's array descriptor of ``shape`` / ``byte_strides`` from ``tensor``'s first element, holding ``tensor``
-    (kept alive as long as the descriptor)."""
+def _descriptor_ctype(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: Sequence[int],
+                      warp_dtype: Any) -> Any:
+    """Warp's array descriptor (a ctypes ``array_t``) of ``shape`` / ``byte_strides`` from ``tensor``'s first element,
+    built field by field, holding ``tensor`` (kept alive as long as the descriptor)."""
     kind = _descriptor_type()
     descriptor = kind.__new__(kind)  # zero-filled (grad 0, flags 0); set field by field (0.4 us less than __init__)
     descriptor.data = tensor.data_ptr()
@@ -116,23 +117,26 @@ def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: list
     return descriptor
 
 
-# A 1-D descriptor's bytes (Warp's ``array_t``, 56 bytes): data, grad, shape[0] (shape[1:] zero), strides[0]
-# (strides[1:] zero), ndim, flags, padding. One ``from_buffer_copy`` of these takes 0.3 us less than ``_descriptor``.
-_ONE_DIMENSIONAL = struct.Struct("<QQi12xi12xHH4x")
+# Warp's ``array_t`` as bytes (56): data, grad, shape[4], strides[4] (int32, unused ones zero), ndim, flags, padding.
+_ARRAY = struct.Struct("<QQ4i4iHH4x")
 
 
 @functools.cache
-def _packs_one_dimensional() -> bool:
-    """Whether this Warp's ``array_t`` has the layout ``_ONE_DIMENSIONAL`` packs (checked once against a descriptor
-    built field by field; ``_flat_descriptor`` builds field by field otherwise)."""
-    probe = torch.zeros(3)
-    return bytes(_descriptor(probe, (3,), [4], None)) == _ONE_DIMENSIONAL.pack(probe.data_ptr(), 0, 3, 4, 1, 0)
+def _packs_arrays() -> bool:
+    """Whether this Warp's ``array_t`` has the layout ``_ARRAY`` packs (checked once against descriptors built field
+    by field; launch arrays are built field by field otherwise)."""
+    probe = torch.zeros(3, 2)
+    return (bytes(_descriptor_ctype(probe, (3,), [4], None)) == _ARRAY.pack(probe.data_ptr(), 0, 3, 0, 0, 0, 4, 0, 0,
+                                                                              0, 1, 0)
+            and bytes(_descriptor_ctype(probe, (3, 2), [8, 4], None)) == _ARRAY.pack(probe.data_ptr(), 0, 3, 2, 0, 0, 8,
+                                                                                     4, 0, 0, 2, 0))
 
 
-class FlatArray(tuple):
-    """A 1-D launch array not yet packed: (tensor, data pointer, count, byte stride, (Warp dtype, 1)). A replayed
-    launch packs it straight into its own descriptor's bytes (``_ONE_DIMENSIONAL``), without the ctypes object a
-    descriptor costs to build; ``ctype()`` builds that descriptor where one is needed (``wp.launch``)."""
+class PackedArray(tuple):
+    """A launch array as the bytes of Warp's ``array_t``: (tensor, its 56 bytes, (Warp dtype, rank)). A replayed
+    launch copies the bytes into its own descriptor, without the ctypes object a descriptor costs to build (about
+    1.5 us of host time an argument); ``ctype()`` builds that descriptor where one is needed (``wp.launch``). Holds
+    the tensor, as a descriptor does."""
 
     __slots__ = ()
 
@@ -142,35 +146,52 @@ class FlatArray(tuple):
 
     @property
     def _wp_type(self) -> tuple[Any, int]:  # what ``concrete`` resolves a generic kernel by, as a descriptor's
-        return self[4]
+        return self[2]
 
     def ctype(self) -> Any:
-        """Warp's array descriptor of these fields (holding the tensor, as every descriptor does)."""
-        tensor, pointer, count, byte_stride, (warp_dtype, _) = self
-        if not _packs_one_dimensional():
-            return _descriptor(tensor, (count,), [byte_stride], warp_dtype)
-        descriptor = _descriptor_type().from_buffer_copy(_ONE_DIMENSIONAL.pack(pointer, 0, count, byte_stride, 1, 0))
+        """Warp's array descriptor of these bytes (holding the tensor)."""
+        tensor, packed, wp_type = self
+        descriptor = _descriptor_type().from_buffer_copy(packed)
         descriptor._tensor = tensor
-        descriptor._wp_type = (warp_dtype, 1)
+        descriptor._wp_type = wp_type
         return descriptor
 
 
-_INT32 = range(-2 ** 31, 2 ** 31)
 _new_tuple = tuple.__new__
+_ZEROS = (0, 0, 0, 0)
 
 
-def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dtype: Any) -> FlatArray:
-    """The 1-D launch array ``_descriptor(tensor, (count,), [byte_stride], warp_dtype)`` stands for, as a
-    ``FlatArray``. ValueError where ``count`` or ``byte_stride`` does not fit Warp's int32 shape and stride fields."""
-    if count not in _INT32 or byte_stride not in _INT32:
+def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: Sequence[int], warp_dtype: Any) -> Any:
+    """The launch array of ``shape`` / ``byte_strides`` from ``tensor``'s first element: a ``PackedArray`` (a
+    descriptor built field by field where this Warp's layout differs). ValueError where an extent or a byte stride
+    does not fit Warp's int32 fields (a ctypes field would wrap silently)."""
+    ndim = len(shape)
+    if not _packs_arrays():
+        return _descriptor_ctype(tensor, shape, byte_strides, warp_dtype)
+    try:
+        packed = _ARRAY.pack(tensor.data_ptr(), 0, *shape, *_ZEROS[ndim:], *byte_strides, *_ZEROS[ndim:], ndim, 0)
+    except struct.error:
+        raise ValueError(f"tensor: shape {tuple(shape)} / byte strides {tuple(byte_strides)} do not fit a Warp "
+                         f"array's int32 fields") from None
+    return _new_tuple(PackedArray, (tensor, packed, (warp_dtype, ndim)))
+
+
+def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dtype: Any) -> Any:
+    """``_descriptor(tensor, (count,), [byte_stride], warp_dtype)``, with the 1-D packing spelled out (the launch
+    arrays most ops pass). ValueError where ``count`` or ``byte_stride`` does not fit Warp's int32 fields."""
+    if not _packs_arrays():
+        return _descriptor_ctype(tensor, (count,), [byte_stride], warp_dtype)
+    try:
+        packed = _ARRAY.pack(tensor.data_ptr(), 0, count, 0, 0, 0, byte_stride, 0, 0, 0, 1, 0)
+    except struct.error:
         raise ValueError(f"tensor: {count} elements of {byte_stride} bytes do not fit a Warp array's int32 shape and "
-                         f"byte strides")
-    return _new_tuple(FlatArray, (tensor, tensor.data_ptr(), count, byte_stride, (warp_dtype, 1)))
+                         f"byte strides") from None
+    return _new_tuple(PackedArray, (tensor, packed, (warp_dtype, 1)))
 
 
 def as_ctype(arg: Any) -> Any:
-    """A launch argument as ``wp.launch`` takes it: a ``FlatArray`` as its descriptor, anything else as it is."""
-    return arg.ctype() if type(arg) is FlatArray else arg
+    """A launch argument as ``wp.launch`` takes it: a ``PackedArray`` as its descriptor, anything else as it is."""
+    return arg.ctype() if type(arg) is PackedArray else arg
 
 
 def reinterpreted_array(tensor: torch.Tensor, shape: tuple[int, ...], dtype: Any) -> Any:
@@ -295,18 +316,20 @@ _replays = threading.local()  # a recorded launch is mutable state: one per thre
 
 class _Replay:
     """A recorded launch and what was last set on it: the dimensions, the positions of the kernel's array
-    arguments (fixed by its signature), a descriptor of the replay's own per array argument (``slots``: a
-    ``FlatArray`` is packed into its bytes; any other array is set in its place for the launch and the slot put back
-    after it, so no tensor is kept alive) and the other arguments' values (``_scalar_key``)."""
+    arguments (fixed by its signature), a descriptor of the replay's own per array argument (``descriptors``, and
+    ``slots``: their bytes; a ``PackedArray``'s bytes are copied in, any other array is set in its place for the
+    launch and the replay's descriptor put back after it, so no tensor is kept alive) and the other arguments' values
+    (``_scalar_key``)."""
 
-    __slots__ = ("command", "dim", "arrays", "slots", "scalars")
+    __slots__ = ("command", "dim", "arrays", "descriptors", "slots", "scalars")
 
     def __init__(self, command: Any, dim: Any, arrays: tuple[int, ...], scalars: dict[int, Any]):
         self.command, self.dim, self.arrays, self.scalars = command, dim, arrays, scalars
-        self.slots = {}
-        for i in arrays:  # the launch's parameter is the slot itself, so packing into it sets the argument
-            slot = self.slots[i] = _descriptor_type()(0, 0, 1, (0,), [0])
-            command.set_param_at_index_from_ctype(i, slot)
+        self.descriptors, self.slots = {}, {}
+        for i in arrays:  # the launch's parameter is the slot's descriptor itself: writing its bytes sets the argument
+            descriptor = self.descriptors[i] = _descriptor_type()(0, 0, 1, (0,), [0])
+            self.slots[i] = memoryview(descriptor).cast("B")
+            command.set_param_at_index_from_ctype(i, descriptor)
 
 
 def _scalar_key(arg: Any) -> Any:
@@ -341,16 +364,15 @@ def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_
     if dim != replay.dim:
         command.set_dim(dim)
         replay.dim = dim
-    slots, pack = replay.slots, _ONE_DIMENSIONAL.pack_into
-    flat = _packs_one_dimensional()
+    slots = replay.slots
     for i in replay.arrays:
         arg = inputs[i]
-        if flat and type(arg) is FlatArray:
-            pack(slots[i], 0, arg[1], 0, arg[2], arg[3], 1, 0)
+        if type(arg) is PackedArray:
+            slots[i][:] = arg[1]  # the slot's bytes (a memoryview): it is the launch's parameter
         elif isinstance(arg, ctypes.Structure):
             command.set_param_at_index_from_ctype(i, arg)
-        else:  # a wp.array (or a FlatArray where the packed layout does not apply): Warp packs and checks it
-            command.set_param_at_index(i, as_ctype(arg))
+        else:  # a wp.array: Warp packs and checks it
+            command.set_param_at_index(i, arg)
     scalars = replay.scalars
     for i, previous in scalars.items():
         value = _scalar_key(inputs[i])
@@ -376,11 +398,11 @@ def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_d
         cuda_graphs.keep_alive(replay.command.module_exec)
     try:
         replay.command.launch(stream)
-    finally:  # the slots back where another array stood in (a packed slot holds no reference)
-        command, params, slots = replay.command, replay.command.params, replay.slots
+    finally:  # the replay's descriptors back where another array stood in (they hold no tensor)
+        command, params, descriptors = replay.command, replay.command.params, replay.descriptors
         for i in replay.arrays:
-            if params[i + 1] is not slots[i]:
-                command.set_param_at_index_from_ctype(i, slots[i])
+            if params[i + 1] is not descriptors[i]:
+                command.set_param_at_index_from_ctype(i, descriptors[i])
 
 
 @contextlib.contextmanager

@@ -52,11 +52,15 @@ def test_kernel_array_is_from_torchs_descriptor(case):
         "empty": (torch.zeros(0, 4), None), "empty_vec4": (torch.zeros(0, 4), wp.vec4),
         "one_vec4": (torch.zeros(4), wp.vec4), "uint32_of_int32": (torch.zeros(5, dtype=torch.int32), wp.uint32),
     }[case]
-    got = warp_runtime.kernel_array(tensor, dtype)
+    arg = warp_runtime.kernel_array(tensor, dtype)
     want = wp.from_torch(tensor, dtype=dtype, requires_grad=False, return_ctype=True)
+    got = warp_runtime.as_ctype(arg)
     assert (got.data, got.grad, got.ndim) == (want.data, want.grad, want.ndim)
     assert list(got.shape)[:got.ndim] == list(want.shape)[:want.ndim]
     assert list(got.strides)[:got.ndim] == list(want.strides)[:want.ndim]
+    field_by_field = warp_runtime._descriptor_ctype(tensor, tuple(got.shape)[:got.ndim], tuple(got.strides)[:got.ndim],
+                                                    None)
+    assert bytes(got) == bytes(field_by_field)  # the packed bytes: every field, unused slots and flags included
 
 
 def test_kernel_array_rejects_bad_views():
@@ -85,10 +89,7 @@ def test_reinterpreted_array_is_the_views_descriptor(case):
         "empty": (torch.zeros(0, 8), (0, 2), wp.vec4, lambda t: t.view(0, 2, 4)),
     }[case]
     got = warp_runtime.reinterpreted_array(tensor, shape, dtype)
-    want = warp_runtime.kernel_array(view(tensor), dtype)
-    assert (got.data, got.ndim, got._wp_type) == (want.data, want.ndim, want._wp_type)
-    assert list(got.shape)[:got.ndim] == list(want.shape)[:want.ndim]
-    assert list(got.strides)[:got.ndim] == list(want.strides)[:want.ndim]
+    assert_descriptor_bytes(got, warp_runtime.kernel_array(view(tensor), dtype))
 
 
 @pytest.mark.parametrize("case", ["scalars", "vec16_rows", "vec8_shares", "float64", "n1_odd_stride", "empty"])
@@ -111,14 +112,16 @@ def test_flat_array_is_the_flat_views_descriptor(case):
     assert_descriptor_bytes(arg, want)
 
 
-def assert_descriptor_bytes(arg: warp_runtime.FlatArray, want: object) -> None:
-    """A ``FlatArray`` as a descriptor, and packed into a replay's slot, equals ``want`` in every byte (the unused
-    shape / stride slots and the flags included), with the same (dtype, rank) for overload resolution."""
+def assert_descriptor_bytes(arg: object, want: object) -> None:
+    """A launch array (``PackedArray``) as a descriptor, and as the bytes a replay copies into its own descriptor,
+    equals ``want`` in every byte (the unused shape / stride slots and the flags included), with the same (dtype,
+    rank) for overload resolution."""
+    want = warp_runtime.as_ctype(want)
     got = warp_runtime.as_ctype(arg)
     assert (got.data, got.ndim, got._wp_type, arg._wp_type) == (want.data, want.ndim, want._wp_type, want._wp_type)
     assert bytes(got) == bytes(want)
     slot = warp_runtime._descriptor_type()(7, 7, 1, (9,), [9])  # stale values: every byte must be written
-    warp_runtime._ONE_DIMENSIONAL.pack_into(slot, 0, arg[1], 0, arg[2], arg[3], 1, 0)
+    memoryview(slot).cast("B")[:] = arg[1]
     assert bytes(slot) == bytes(want)
 
 
@@ -144,10 +147,11 @@ def test_span_array_is_the_spanning_views_descriptor(case):
     assert_descriptor_bytes(warp_runtime.span_array(tensor), want)
 
 
-def test_one_dimensional_descriptors_are_packed_on_this_warp():
-    """The packed layout matches this Warp's ``array_t`` (else every 1-D descriptor is built field by field)."""
+def test_launch_arrays_are_packed_on_this_warp():
+    """The packed layout matches this Warp's ``array_t`` (else every launch array is built field by field)."""
     warp_runtime.warp()
-    assert warp_runtime._packs_one_dimensional()
+    assert warp_runtime._packs_arrays()
+    assert type(warp_runtime.kernel_array(torch.zeros(2, 3))) is warp_runtime.PackedArray
 
 
 def test_one_dimensional_descriptor_rejects_what_int32_cannot_hold():
@@ -155,6 +159,8 @@ def test_one_dimensional_descriptor_rejects_what_int32_cannot_hold():
         warp_runtime._flat_descriptor(torch.zeros(1), 2 ** 31, 4, None)
     with pytest.raises(ValueError, match="int32"):
         warp_runtime._flat_descriptor(torch.zeros(1), 1, 2 ** 31, None)
+    with pytest.raises(ValueError, match="int32"):  # n-d too (a ctypes int field would wrap silently)
+        warp_runtime._descriptor(torch.zeros(1), (2, 3), [2 ** 31, 4], None)
 
 
 def test_reinterpreted_array_rejects_other_bytes():
