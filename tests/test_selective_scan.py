@@ -384,6 +384,10 @@ def test_warp_b_c_gradients_take_their_inputs_layout(parallel):
             assert grad.shape == given.shape and grad.stride() == given.stride(), layout
     for a, b in zip(grads["contiguous"], grads["time-major"]):
         assert torch.equal(a, b)
+    # the chunk states alone (rows left out, or a bare tensor) give the same gradients: the rows are made anew
+    for states_only in ((saved.states,), saved.states):
+        again = warp.backward(grad_out, None, *args, states_only, plan)[3:5]
+        assert all(torch.equal(a, b) for a, b in zip(again, grads["time-major"]))
 
 
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, D=False)], ids=str)

@@ -1254,8 +1254,10 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     plan = plan or Plan.for_device(u.device)
     if not plan.parallel:
         u, delta, z, grad_out = (_per_step(t, plan) for t in (u, delta, z, grad_out))
-    saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2] if saved is None else (
-        Saved(*saved))
+    if saved is None:
+        saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
+    else:  # a bare states tensor (what forward returned before ``Saved``) is the states alone, not a sequence of rows
+        saved = Saved(saved) if isinstance(saved, torch.Tensor) else Saved(*saved)
     states = saved.states
     nchunks = plan.chunks(length)
     channels = batch * dim
