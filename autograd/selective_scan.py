@@ -74,6 +74,15 @@ def _rows_layout(t: torch.Tensor) -> torch.Tensor:
     return t.transpose(-1, -2).contiguous().transpose(-1, -2)
 
 
+def _prepared(name: str, t: torch.Tensor, compute: torch.dtype) -> torch.Tensor:
+    """Input ``name`` in the compute dtype: u, delta, z with any strides; B, C contiguous or time-major; the rest
+    contiguous."""
+    t = _as(t, compute)
+    if name in ("u", "delta", "z"):
+        return t
+    return _rows_layout(t) if name in ("B", "C") else t.contiguous()
+
+
 def _check_flag(name: str, value: object) -> bool:
     if not isinstance(value, bool):
         raise TypeError(f"{name}: expected a bool, got {type(value).__name__}")
@@ -118,14 +127,7 @@ def selective_scan_fn(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: 
     name = current_backend(backend)
 
     compute = torch.float64 if any(t.dtype == torch.float64 for _, t in present) else torch.float32
-    def prepared(name: str, t: torch.Tensor) -> torch.Tensor:
-        """In the compute dtype: u, delta, z with any strides; B, C contiguous or time-major; the rest contiguous."""
-        t = _as(t, compute)
-        if name in ("u", "delta", "z"):
-            return t
-        return _rows_layout(t) if name in ("B", "C") else t.contiguous()
-
-    args = [None if t is None else prepared(name, t) for name, t in named]
+    args = [None if t is None else _prepared(name, t, compute) for name, t in named]
     result = SelectiveScanFn.apply(*args, delta_softplus, return_last_state, name)
     if return_last_state:
         out, last = result

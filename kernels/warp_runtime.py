@@ -177,8 +177,8 @@ def _descriptor(tensor: torch.Tensor, shape: tuple[int, ...], byte_strides: Sequ
 
 
 def _flat_descriptor(tensor: torch.Tensor, count: int, byte_stride: int, warp_dtype: Any) -> Any:
-    """``_descriptor(tensor, (count,), [byte_stride], warp_dtype)``, with the 1-D packing spelled out (the launch
-    arrays most ops pass). ValueError where ``count`` or ``byte_stride`` does not fit Warp's int32 fields."""
+    """``_descriptor(tensor, (count,), [byte_stride], warp_dtype)``, its packing spelled out: the launch arrays most
+    ops pass, where a shared helper's argument tuple costs 0.3 us an array. ValueError as ``_descriptor``."""
     if not _packs_arrays():
         return _descriptor_ctype(tensor, (count,), [byte_stride], warp_dtype)
     try:
@@ -321,11 +321,11 @@ class _Replay:
     launch and the replay's descriptor put back after it, so no tensor is kept alive) and the other arguments' values
     (``_scalar_key``)."""
 
-    __slots__ = ("command", "dim", "arrays", "descriptors", "slots", "scalars")
+    __slots__ = ("command", "dim", "arrays", "descriptors", "slots", "displaced", "scalars")
 
     def __init__(self, command: Any, dim: Any, arrays: tuple[int, ...], scalars: dict[int, Any]):
         self.command, self.dim, self.arrays, self.scalars = command, dim, arrays, scalars
-        self.descriptors, self.slots = {}, {}
+        self.descriptors, self.slots, self.displaced = {}, {}, []
         for i in arrays:  # the launch's parameter is the slot's descriptor itself: writing its bytes sets the argument
             descriptor = self.descriptors[i] = _descriptor_type()(0, 0, 1, (0,), [0])
             self.slots[i] = memoryview(descriptor).cast("B")
@@ -364,15 +364,17 @@ def _replay(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_
     if dim != replay.dim:
         command.set_dim(dim)
         replay.dim = dim
-    slots = replay.slots
+    slots, displaced = replay.slots, replay.displaced
     for i in replay.arrays:
         arg = inputs[i]
         if type(arg) is PackedArray:
             slots[i][:] = arg[1]  # the slot's bytes (a memoryview): it is the launch's parameter
-        elif isinstance(arg, ctypes.Structure):
+            continue
+        if isinstance(arg, ctypes.Structure):
             command.set_param_at_index_from_ctype(i, arg)
         else:  # a wp.array: Warp packs and checks it
             command.set_param_at_index(i, arg)
+        displaced.append(i)
     scalars = replay.scalars
     for i, previous in scalars.items():
         value = _scalar_key(inputs[i])
@@ -399,10 +401,9 @@ def launch(kernel: Any, dim: Any, inputs: list[Any], like: torch.Tensor, block_d
     try:
         replay.command.launch(stream)
     finally:  # the replay's descriptors back where another array stood in (they hold no tensor)
-        command, params, descriptors = replay.command, replay.command.params, replay.descriptors
-        for i in replay.arrays:
-            if params[i + 1] is not descriptors[i]:
-                command.set_param_at_index_from_ctype(i, descriptors[i])
+        for i in replay.displaced:
+            replay.command.set_param_at_index_from_ctype(i, replay.descriptors[i])
+        replay.displaced.clear()
 
 
 @contextlib.contextmanager

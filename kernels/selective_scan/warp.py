@@ -1145,14 +1145,14 @@ def _transposed_rows(x: torch.Tensor) -> torch.Tensor:
 
 def _common(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor,
             D: torch.Tensor | None, z: torch.Tensor | None, delta_bias: torch.Tensor | None,
-            delta_softplus: bool, plan: Plan, saved: Saved | None = None
+            delta_softplus: bool, plan: Plan, rows: tuple[torch.Tensor, torch.Tensor] | None = None
             ) -> tuple[Any, list[int], list[Any], tuple[torch.Tensor, torch.Tensor]]:
     """Kernels, size/flag arguments and input arrays shared by the forward and backward launches, and B, C
-    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays; ``saved``'s where
+    transposed to contiguous (batch, groups, L, N) rows (the tensors behind two of the arrays; ``rows`` where
     given)."""
     ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
     zeros = u.new_zeros(u.shape[1]) if D is None or delta_bias is None else None  # a launch saved when both given
-    bt, ct = (_transposed_rows(B), _transposed_rows(C)) if saved is None else saved.rows(B, C)
+    bt, ct = rows or (_transposed_rows(B), _transposed_rows(C))
     arrays = [_span(u), _span(delta), _rows(A, ks.vec), _rows(bt, ks.vec), _rows(ct, ks.vec),
               _flat(zeros if D is None else D), _span(u if z is None else z),
               _flat(zeros if delta_bias is None else delta_bias)]
@@ -1258,14 +1258,13 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
         saved = forward(u, delta, A, B, C, D, z, delta_bias, delta_softplus, True, plan)[2]
     else:  # a bare states tensor (what forward returned before ``Saved``) is the states alone, not a sequence of rows
         saved = Saved(saved) if isinstance(saved, torch.Tensor) else Saved(*saved)
-    states = saved.states
+    states, (bt, ct) = saved.states, saved.rows(B, C)
     nchunks = plan.chunks(length)
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
     if parallel_launch:
         # the first launch (chunk_carries) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
-        ct = _transposed_rows(C) if saved.c_rows is None else saved.c_rows
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
         read_strides = _strides_table(u, {DELTA: delta, Z: z, DOUT: grad_out})  # the rows chunk_carries reads
         local = u.new_empty(batch, dim, nchunks, n)
@@ -1279,7 +1278,6 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                              _flat(dt_sums), read_strides], like=u)
         # the host work below runs while chunk_carries does; only the arrays the chunk-parallel kernels take
         du, ddelta, dz, strides = _gradient_outputs(u, delta, z, grad_out)
-        bt = _transposed_rows(B) if saved.b_rows is None else saved.b_rows
         arrays = [_span(u), delta_span, a_rows, _rows(bt, ks.vec), ct_rows, _flat(zeros if D is None else D),
                   z_span, bias_flat]
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, nchunks, True)
@@ -1306,7 +1304,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
             if ks.partials:
                 dBt, dCt = dBt.sum(0), dCt.sum(0)
     else:
-        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan, saved)
+        ks, sizes, arrays, _ = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan, (bt, ct))
         du, ddelta, dz, strides = _gradient_outputs(u, delta, z, grad_out)
         dBt, dCt, dA_rows, dD_rows, dbias_rows = _gradient_sums(u, B, n, ks, 1, False)
         outputs = [_span(du), _span(ddelta), _span(dz), _rows(dBt, ks.vec), _rows(dCt, ks.vec), _flat(dBt),
