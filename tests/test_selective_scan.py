@@ -144,19 +144,21 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
         assert rel_err(got[name].cpu(), ref[name]) < 5e-5, name
 
 
-@pytest.mark.parametrize("chunk,sub,keep_starts,by_state,prefetch", [
-    (16, 4, False, False, 1), (32, 2, False, False, 1), (32, 8, False, False, 1), (64, 64, False, False, 1),
-    (16, 4, True, False, 1), (32, 2, True, False, 1), (64, 2, True, False, 1), (32, 4, False, False, 1),
-    (16, 1, False, True, 1), (8, 1, False, True, 1), (64, 2, True, False, 4), (16, 4, False, False, 3)])
+@pytest.mark.parametrize("chunk,sub,keep_starts,by_state,prefetch,piece", [
+    (16, 4, False, False, 1, 0), (32, 2, False, False, 1, 0), (32, 8, False, False, 1, 0), (64, 64, False, False, 1, 0),
+    (16, 4, True, False, 1, 0), (32, 2, True, False, 1, 0), (64, 2, True, False, 1, 0), (32, 4, False, False, 1, 0),
+    (16, 1, False, True, 1, 0), (8, 1, False, True, 1, 0), (64, 2, True, False, 4, 0), (16, 4, False, False, 3, 0),
+    (64, 2, False, False, 8, 4), (32, 4, False, False, 1, 8), (16, 2, False, False, 3, 16)])
 @pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
-def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, prefetch, case):
+def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, prefetch, piece, case):
     """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 64x2 with kept sub-chunk starts
-    is the CUDA default, whose shuffles and thread pairs only run on CUDA), run on the CPU."""
+    is the CUDA default, whose shuffles and thread pairs only run on CUDA), run on the CPU. With pieces, the
+    forward saves a state every ``piece`` steps, at steps the prefetched output pass reaches mid-group too."""
     from unilion.kernels.selective_scan import warp
 
-    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, prefetch=prefetch)
+    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, prefetch=prefetch, piece=piece)
     check_plan_against_reference(plan, case, torch.device("cpu"))
 
 
@@ -169,7 +171,10 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
                                      dict(chunk=8, sub=1, by_state=True), dict(shuffle=True, partials=True),
                                      dict(shuffle=True, split=2, keep_starts=True, partials=True),
                                      dict(shuffle=True, split=4, keep_starts=True, partials=True),
-                                     dict(shuffle=True, split=2, keep_starts=True, backward_registers=96)], ids=str)
+                                     dict(shuffle=True, split=2, keep_starts=True, backward_registers=96),
+                                     dict(shuffle=True, split=2, piece=4, prefetch=8),
+                                     dict(shuffle=True, split=2, piece=16, partials=True, backward_registers=128)],
+                         ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
 def test_warp_cuda_schedule_options_match_reference(options, case):
@@ -236,7 +241,7 @@ def check_plan_against_reference(plan, case: Case, device: torch.device) -> None
     on_device = tuple(t.to(device) if isinstance(t, torch.Tensor) else t for t in args)
     out, last, saved = warp.forward(*on_device, True, plan)
     ref_out, ref_last, ref_saved = reference.forward(*args, True)
-    assert saved.states.shape == (case.batch, case.dim, math.ceil(case.length / plan.chunk), case.n)
+    assert saved.states.shape == (case.batch, case.dim, plan.saved_states(case.length), case.n)
     assert rel_err(out.cpu(), ref_out) < 1e-12 and rel_err(last.cpu(), ref_last) < 1e-12
     g = torch.Generator().manual_seed(9)
     grad_out = torch.randn(out.shape, generator=g, dtype=torch.float64)
@@ -586,10 +591,14 @@ def test_backward_register_cap_reaches_the_cuda_kernel():
                                              (dict(split=3), "split must be"), (dict(prefetch=0), "prefetch must"),
                                              (dict(prefetch=17), "prefetch must"),
                                              (dict(backward_registers=16), "backward_registers must"),
-                                             (dict(backward_registers=256), "backward_registers must")], ids=str)
+                                             (dict(backward_registers=256), "backward_registers must"),
+                                             (dict(piece=6), "piece"), (dict(piece=3), "piece"),
+                                             (dict(chunk=64, sub=2, piece=64), "piece"),
+                                             (dict(piece=4, parallel=False), "piece"),
+                                             (dict(piece=4, by_state=True), "piece")], ids=str)
 def test_warp_plan_rejects_bad_schedules(options, message):
     from unilion.kernels.selective_scan import warp
 
-    options = {"chunk": 64, "sub": 2, **options}
+    options = {"chunk": 64, "sub": 2, "parallel": True, **options}
     with pytest.raises(ValueError, match=message):
-        warp.Plan(True, options.pop("chunk"), options.pop("sub"), **options)
+        warp.Plan(options.pop("parallel"), options.pop("chunk"), options.pop("sub"), **options)

@@ -85,6 +85,10 @@ class Plan:
     backward_registers: int = 0  # CUDA chunk_backward: a register cap (``__maxnreg__``; 0: the compiler's choice,
     #                              153 for the default plan's other settings, so 12 warps an SM): fewer registers,
     #                              more warps, spills (the CUDA default: BACKWARD_REGISTERS_CUDA)
+    piece: int = 0  # chunk-parallel: the forward saves the state every ``piece`` steps (chunk / piece states a chunk,
+    #               memory O(batch dim N L / piece)) and ``chunk_backward`` walks a chunk piece by piece, the piece's
+    #               piece / sub sub-chunk starts held in registers (its loops unrolled), where ``keep_starts`` keeps
+    #               a chunk's starts in local memory (2 KB of traffic a thread at 64x2 on CUDA); 0: off
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
     #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
     #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
@@ -99,6 +103,11 @@ class Plan:
             raise ValueError(f"plan: prefetch must be in [1, 16], got {self.prefetch}")
         if self.backward_registers and not 32 <= self.backward_registers <= 255:
             raise ValueError(f"plan: backward_registers must be 0 or in [32, 255], got {self.backward_registers}")
+        if self.piece and not (self.parallel and not self.by_state and self.chunk % self.piece == 0
+                               and self.piece % self.sub == 0 and self.piece // self.sub <= 16):
+            raise ValueError(f"plan: piece ({self.piece}) needs the chunk-parallel schedule without by_state, must "
+                             f"divide chunk ({self.chunk}), be a multiple of sub ({self.sub}) and hold at most 16 "
+                             f"sub-chunks")
 
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
@@ -113,6 +122,10 @@ class Plan:
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
+
+    def saved_states(self, length: int) -> int:
+        """States the forward saves a channel for the backward: one a chunk, or one a piece (``piece``)."""
+        return self.chunks(length) * (self.chunk // self.piece if self.parallel and self.piece else 1)
 
 # x from the lane ``lane ^ lanes`` of the warp (CUDA; the CPU never calls it: its launches are one thread wide)
 _SHFL_XOR = """
@@ -147,7 +160,7 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
              shuffle: bool = False, split: int = 1, prefetch: int = 1, partials: bool = False,
-             backward_registers: int = 0) -> types.SimpleNamespace:
+             backward_registers: int = 0, piece: int = 0) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -170,6 +183,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     psub_rows = sub_rows if split == 1 else wp.types.matrix(shape=(sub, pn), dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
     sub_steps = wp.types.vector(length=sub, dtype=scalar)
+    pieces = chunk // piece if piece else 1  # states the chunk-parallel forward saves a chunk (Plan.piece)
+    piece_subs = piece // sub if piece else 1
+    piece_states = wp.types.matrix(shape=(piece_subs, pn), dtype=scalar)
     scalar2 = wp.types.vector(length=2, dtype=scalar)
     pre_steps = wp.types.vector(length=prefetch, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
@@ -493,6 +509,89 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             x = x + shfl_xor(x, 2)
         return x
 
+    @wp.func(inline=True)
+    def advance_sub(h: pvec, s0: int, t1: int, delta: wp.array(dtype=scalar), pdelta: wp.vec2i,
+                    u: wp.array(dtype=scalar), pu: wp.vec2i, Bt: wp.array(dtype=pvec), bc: int, a: pvec, db: scalar,
+                    use_softplus: int) -> pvec:
+        """``chunk_backward``'s share of the state after the ``sub`` steps from ``s0``, from ``h`` before them. A step
+        past the chunk's end ``t1`` is a no-op (dt = 0): no branch around the unrolled steps."""
+        for i in range(sub):
+            t = wp.min(s0 + i, t1 - 1)
+            dt = wp.where(s0 + i < t1, step_dt(delta, pdelta, t, db, use_softplus), zero)
+            h = wp.cw_mul(pvdecay((dt * log2e) * a), h) + (dt * get(u, ix(pu, t))) * getp(Bt, bc + t * split)
+        return h
+
+    @wp.func(inline=True)
+    def reverse_sub(s0: int, h: pvec, carry: pvec, dA_acc: pvec, dD_acc: scalar, dbias_acc: scalar, t1: int,
+                    share: int, tid: int, base: int, bc: int, a: pvec, dd: scalar, db: scalar,
+                    use_softplus: int, u: wp.array(dtype=scalar), pu: wp.vec2i, delta: wp.array(dtype=scalar),
+                    pdelta: wp.vec2i, Bt: wp.array(dtype=pvec), Ct: wp.array(dtype=pvec), z: wp.array(dtype=scalar),
+                    pz: wp.vec2i, dout: wp.array(dtype=scalar), pdout: wp.vec2i, dz: wp.array(dtype=scalar),
+                    pdz: wp.vec2i, du: wp.array(dtype=scalar), pdu: wp.vec2i, ddelta: wp.array(dtype=scalar),
+                    pddelta: wp.vec2i, dBt: wp.array(dtype=pvec), dCt: wp.array(dtype=pvec),
+                    dB_flat: wp.array(dtype=scalar), dC_flat: wp.array(dtype=scalar)):
+        """``chunk_backward``'s reverse walk over the sub-chunk of ``sub`` steps from ``s0`` (``h``: the state before
+        it) -> (carry, dA, dD, d(delta_bias) sums) after it. The steps are staged: the recompute keeps each step's
+        state, decay, dt, softplus slope and u for the reverse steps, which then need no exp of their own. A step
+        past the chunk's end ``t1`` runs with dt = 0, dy = 0 and slope 0 (it changes nothing) and stores nothing,
+        so the warp's shuffles never sit inside a divergent branch."""
+        hs = psub_rows()
+        decays = psub_rows()
+        dts = sub_steps()
+        slopes = sub_steps()
+        us = sub_steps()
+        for i in range(sub):
+            t = wp.min(s0 + i, t1 - 1)
+            x = get(delta, ix(pdelta, t)) + db
+            dt = x
+            slope = one
+            if use_softplus != 0:
+                sp = softplus_sigmoid(x)
+                dt = sp[0]
+                slope = sp[1]
+            valid = s0 + i < t1
+            dt = wp.where(valid, dt, zero)
+            ut = get(u, ix(pu, t))
+            decay = pvdecay((dt * log2e) * a)
+            h = wp.cw_mul(decay, h) + (dt * ut) * getp(Bt, bc + t * split)
+            hs[i] = h
+            decays[i] = decay
+            dts[i] = dt
+            slopes[i] = wp.where(valid, slope, zero)
+            us[i] = ut
+        for ir in range(sub):
+            i = sub - 1 - ir
+            valid = s0 + i < t1
+            t = wp.min(s0 + i, t1 - 1)
+            h = hs[i]
+            dt = dts[i]
+            ut = us[i]
+            bt = getp(Bt, bc + t * split)
+            ct = getp(Ct, bc + t * split)
+            dy = wp.where(valid, get(dout, ix(pdout, t)), zero)
+            if wp.static(gated):
+                zt = get(z, ix(pz, t))
+                sg = sigmoid1(zt)
+                yt = share_sum(wp.dot(ct, h)) + dd * ut
+                if share == 0 and valid:
+                    put(dz, ix(pdz, t), dy * yt * sg * (one + zt * (one - sg)))
+                dy = dy * zt * sg
+            g = carry + dy * ct
+            dtu = dt * ut
+            add_dC_dB_share(dCt, dBt, dC_flat, dB_flat, (bc - share) // split + t, dy * h, dtu * g, tid, base)
+            gb = wp.dot(g, bt)
+            ga = wp.cw_mul(g, h - dtu * bt)
+            dA_acc = dA_acc + dt * ga
+            ddx = share_sum(ut * gb + wp.dot(ga, a)) * slopes[i]
+            gb = share_sum(gb)
+            if share == 0 and valid:
+                put(ddelta, ix(pddelta, t), ddx)
+                put(du, ix(pdu, t), dy * dd + dt * gb)
+            dbias_acc += ddx
+            dD_acc += dy * ut
+            carry = wp.cw_mul(decays[i], g)
+        return carry, dA_acc, dD_acc, dbias_acc
+
     @wp.kernel(module="unique", module_options=options)
     def scan_forward(offset: int, batch: int, dim: int, length: int, group_size: int, groups: int,
                      batch_major: int, use_softplus: int, save: int, parallel: int,
@@ -500,8 +599,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                      Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                      z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
                      out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec),
-                     strides: wp.array(dtype=wp.vec3i)):
-        # parallel: ``states`` holds every chunk's true start state (from ``carry_states``) and is read
+                     kept: wp.array(dtype=vec), strides: wp.array(dtype=wp.vec3i)):
+        # parallel: ``states`` holds every chunk's true start state (from ``carry_states``) and is read; with
+        # ``save`` and pieces (Plan.piece), ``kept`` gets the state at every piece's start
         item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
         pu = place(strides[U], item)
         pdelta = place(strides[DELTA], item)
@@ -537,6 +637,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                             pgates[j] = silu1(get(z, ix(pz, tj)))
                     for j in range(prefetch):
                         if t + j < t1:
+                            if wp.static(pieces > 1):
+                                if save != 0 and (t + j - t0) % piece == 0:
+                                    kept[(row * nchunks + k) * pieces + (t + j - t0) // piece] = h
                             h = wp.cw_mul(vdecay(pdts[j] * a2), h) + (pdts[j] * pus[j]) * getv(Bt, bc + t + j)
                             y = wp.dot(getv(Ct, bc + t + j), h) + dd * pus[j]
                             if wp.static(gated):
@@ -553,6 +656,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     gates = map_silu(load_chunk(z, pz, t0, t1, zero))
             for t in range(t0, t1):
                 dt = zero
+                if wp.static(chunk_parallel and pieces > 1):
+                    if save != 0 and (t - t0) % piece == 0:
+                        kept[(row * nchunks + k) * pieces + (t - t0) // piece] = h
                 if wp.static(chunk_parallel):
                     dt = step_dt(delta, pdelta, t, db, use_softplus)
                 else:
@@ -793,7 +899,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         row = rows[0]
         bc = rows[1] * split + share  # the thread's share of step 0's row in Bt / Ct
         a = A[item[1] * split + share]
-        a2 = a * log2e
         dd = D[item[1]]
         db = bias[item[1]]
         nchunks = (length + CHUNK - 1) // CHUNK
@@ -808,85 +913,45 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         span = chunk_span(item, length)
         t0 = span[0]
         t1 = span[1]
-        subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
-        starts = psub_states()
-        if wp.static(keep_starts):
-            h = states[at * split + share]
-            for s in range(subs):
-                starts[s] = h
-                for i in range(sub):
-                    # a step past the chunk's end is a no-op (dt = 0): no branch around the unrolled steps
-                    t = wp.min(t0 + s * sub + i, t1 - 1)
-                    dt = wp.where(t0 + s * sub + i < t1, step_dt(delta, pdelta, t, db, use_softplus), zero)
-                    h = wp.cw_mul(pvdecay(dt * a2), h) + (dt * get(u, ix(pu, t))) * getp(Bt, bc + t * split)
-        # The sub-chunk's steps are staged: the recompute keeps each step's state, decay, dt, softplus slope and
-        # u for the reverse steps, which then need no exp of their own. A step past the chunk's end runs with
-        # dt = 0, dy = 0 and slope 0 (it changes nothing) and stores nothing, so the warp's shuffles never sit
-        # inside a divergent branch.
-        hs = psub_rows()
-        decays = psub_rows()
-        dts = sub_steps()
-        slopes = sub_steps()
-        us = sub_steps()
-        for sr in range(subs):
-            s0 = t0 + (subs - 1 - sr) * sub
-            h = pvec()
+        if wp.static(piece > 0):
+            # piece by piece in reverse, from the state the forward saved at the piece's start: the piece's
+            # sub-chunk starts are held in registers (its loops unrolled: constant indices), none in local memory
+            npieces = (t1 - t0 + piece - 1) // piece  # a runtime trip count: this loop stays rolled
+            for pr in range(npieces):
+                p = npieces - 1 - pr
+                p0 = t0 + p * piece
+                h = states[(at * pieces + p) * split + share]
+                kept = piece_states()
+                for s in range(piece_subs):
+                    kept[s] = h
+                    if s < piece_subs - 1:
+                        h = advance_sub(h, p0 + s * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
+                for sr in range(piece_subs):
+                    s = piece_subs - 1 - sr
+                    carry, dA_acc, dD_acc, dbias_acc = reverse_sub(p0 + s * sub, kept[s], carry, dA_acc, dD_acc, dbias_acc, t1, share, tid,
+                                         base, bc, a, dd, db, use_softplus, u, pu, delta, pdelta, Bt, Ct, z,
+                                         pz, dout, pdout, dz, pdz, du, pdu, ddelta, pddelta, dBt, dCt, dB_flat,
+                                         dC_flat)
+        else:
+            subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
+            starts = psub_states()
             if wp.static(keep_starts):
-                h = starts[subs - 1 - sr]
-            else:
-                h = states[at * split + share]  # reloaded per sub-chunk (L1) rather than held in 16 registers
-                for t in range(t0, s0):
-                    h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
-            for i in range(sub):
-                t = wp.min(s0 + i, t1 - 1)
-                x = get(delta, ix(pdelta, t)) + db
-                dt = x
-                slope = one
-                if use_softplus != 0:
-                    sp = softplus_sigmoid(x)
-                    dt = sp[0]
-                    slope = sp[1]
-                valid = s0 + i < t1
-                dt = wp.where(valid, dt, zero)
-                ut = get(u, ix(pu, t))
-                decay = pvdecay(dt * a2)
-                h = wp.cw_mul(decay, h) + (dt * ut) * getp(Bt, bc + t * split)
-                hs[i] = h
-                decays[i] = decay
-                dts[i] = dt
-                slopes[i] = wp.where(valid, slope, zero)
-                us[i] = ut
-            for ir in range(sub):
-                i = sub - 1 - ir
-                valid = s0 + i < t1
-                t = wp.min(s0 + i, t1 - 1)
-                h = hs[i]
-                dt = dts[i]
-                ut = us[i]
-                bt = getp(Bt, bc + t * split)
-                ct = getp(Ct, bc + t * split)
-                dy = wp.where(valid, get(dout, ix(pdout, t)), zero)
-                if wp.static(gated):
-                    zt = get(z, ix(pz, t))
-                    sg = sigmoid1(zt)
-                    yt = share_sum(wp.dot(ct, h)) + dd * ut
-                    if share == 0 and valid:
-                        put(dz, ix(pdz, t), dy * yt * sg * (one + zt * (one - sg)))
-                    dy = dy * zt * sg
-                g = carry + dy * ct
-                dtu = dt * ut
-                add_dC_dB_share(dCt, dBt, dC_flat, dB_flat, (bc - share) // split + t, dy * h, dtu * g, tid, base)
-                gb = wp.dot(g, bt)
-                ga = wp.cw_mul(g, h - dtu * bt)
-                dA_acc = dA_acc + dt * ga
-                ddx = share_sum(ut * gb + wp.dot(ga, a)) * slopes[i]
-                gb = share_sum(gb)
-                if share == 0 and valid:
-                    put(ddelta, ix(pddelta, t), ddx)
-                    put(du, ix(pdu, t), dy * dd + dt * gb)
-                dbias_acc += ddx
-                dD_acc += dy * ut
-                carry = wp.cw_mul(decays[i], g)
+                h = states[at * split + share]
+                for s in range(subs):
+                    starts[s] = h
+                    h = advance_sub(h, t0 + s * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
+            for sr in range(subs):
+                s0 = t0 + (subs - 1 - sr) * sub
+                h = pvec()
+                if wp.static(keep_starts):
+                    h = starts[subs - 1 - sr]
+                else:
+                    h = states[at * split + share]  # reloaded per sub-chunk (L1) rather than held in 16 registers
+                    for t in range(t0, s0):
+                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
+                carry, dA_acc, dD_acc, dbias_acc = reverse_sub(s0, h, carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd,
+                                     db, use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz,
+                                     du, pdu, ddelta, pddelta, dBt, dCt, dB_flat, dC_flat)
         dA_rows[at * split + share] = dA_acc
         if share == 0:
             dD_rows[at] = dD_acc
@@ -1001,7 +1066,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                                  chunk_backward_states=chunk_backward_states,
                                  chunk_ends=chunk_ends,
                                  carry_states=carry_states, chunk_carries=chunk_carries, vec=vec, pvec=pvec, split=split,
-                                 partials=partials, block_dim=BLOCK if tiled else 0)
+                                 partials=partials, pieces=pieces, block_dim=BLOCK if tiled else 0)
 
 
 def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.Tensor, block_dim: int = 0) -> None:
@@ -1133,7 +1198,8 @@ def _schedule(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, z: torch.Tensor
     ks = _kernels(n, str(u.dtype).replace("torch.", ""), cuda, z is not None, tiled, plan.chunk, plan.sub,
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
-                  plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0)
+                  plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0,
+                  plan.piece if plan.parallel else 0)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     return ks, [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
 
@@ -1206,16 +1272,22 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                   bias_flat]
         last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
+        keep_pieces = save_for_backward and ks.pieces > 1
+        kept = u.new_empty(batch, dim, nchunks * ks.pieces, n) if keep_pieces else states
+        starts = _rows(states, ks.vec)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
-                [*sizes, 0, 1, *arrays, _span(out), _rows(last, ks.vec), _rows(states, ks.vec), strides], u)
+                [*sizes, int(keep_pieces), 1, *arrays, _span(out), _rows(last, ks.vec), starts,
+                 _rows(kept, ks.vec) if keep_pieces else starts, strides], u)
+        states = kept
     else:
         ks, sizes, arrays, (bt, ct) = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
         out, strides = _forward_output(u, delta, z)
         last = u.new_zeros(batch, dim, n)
         states = u.new_empty(batch, dim, nchunks if save_for_backward else 0, n)
+        states_rows = _rows(states, ks.vec)
         _launch(ks.forward, channels, dim // B.shape[1],
-                [*sizes, int(save_for_backward), 0, *arrays, _span(out), _rows(last, ks.vec),
-                 _rows(states, ks.vec), strides], u)
+                [*sizes, int(save_for_backward), 0, *arrays, _span(out), _rows(last, ks.vec), states_rows, states_rows,
+                 strides], u)
     return out, last, Saved(states, bt, ct) if save_for_backward else None
 
 
