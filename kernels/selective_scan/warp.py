@@ -275,7 +275,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     def exp2_native(x: scalar) -> scalar: ...
 
     # A decay exp(dt a) as the kernels compute it: on CUDA exp2(dt a2) with a2 = a log2(e), scaled once per
-    # thread; elsewhere exp(dt a2) with a2 = a
+    # thread; elsewhere exp(dt a2) with a2 = a. chunk_backward takes exp2((dt log2(e)) a) instead: one multiply
+    # more a step, 8 registers fewer (no scaled copy of A), 10 SASS instructions a step fewer at its register cap
     vdecay = vector_map(exp2_native, vec, n, "vexp2_") if cuda else vexp
     pvdecay = vdecay if split == 1 else (vector_map(exp2_native, pvec, pn, "vexp2_") if cuda else pvexp)
     log2e = scalar(1.4426950408889634 if cuda else 1.0)
