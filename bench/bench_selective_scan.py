@@ -115,20 +115,21 @@ def parse_plan(name: str) -> Any:
     forward's output pass loads N
     steps ahead (``Plan.prefetch``); then ``mN``: chunk_backward capped at N registers (``Plan.backward_registers``);
     then ``kN``: the forward saves a state every N steps, chunk_backward holds a piece's sub-chunk starts in registers
-    (``Plan.piece``)."""
+    (``Plan.piece``); then ``gN``: a kept sub-chunk start every N sub-chunks (``Plan.keep_every``)."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
-    match = re.fullmatch(rf"(seq|\d+x\d+)([{PLAN_FLAGS}]*)(?:e(\d+))?(?:m(\d+))?(?:k(\d+))?", name)
+    match = re.fullmatch(rf"(seq|\d+x\d+)([{PLAN_FLAGS}]*)(?:e(\d+))?(?:m(\d+))?(?:k(\d+))?(?:g(\d+))?", name)
     if match is None:
         raise ValueError(f"plan name {name!r}: expected seq or CHUNKxSUB, flags from {PLAN_FLAGS!r}, optional eN, "
-                         f"optional mN, optional kN")
-    spec, flags, prefetch, registers, piece = match.groups()
+                         f"optional mN, optional kN, optional gN")
+    spec, flags, prefetch, registers, piece, every = match.groups()
     chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
     return warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
                           keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
                           split=4 if "q" in flags else 2 if "p" in flags else 1,
                           partials="r" in flags, prefetch=int(prefetch or 1),
-                          backward_registers=int(registers or 0), piece=int(piece or 0))
+                          backward_registers=int(registers or 0), piece=int(piece or 0),
+                          keep_every=int(every or 1))
 
 
 def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"

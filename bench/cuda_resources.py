@@ -97,7 +97,7 @@ def main() -> None:
         p = parse_plan(plan)
         ks = warp_scan._kernels(args.n, "float32", True, True, True, p.chunk, p.sub, True, True, p.keep_starts,
                                 p.by_state, p.shuffle, p.split, p.prefetch, p.partials, p.backward_registers,
-                                p.piece)
+                                p.piece, p.keep_every)
         with tempfile.TemporaryDirectory() as tmp:
             for name in KERNELS:
                 paths = wp.compile_aot_module(getattr(ks, name).module, arch=args.arch, module_dir=f"{tmp}/{name}",

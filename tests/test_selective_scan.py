@@ -148,17 +148,20 @@ def test_backward_matches_reference_autograd(backend_name, case, device):
     (16, 4, False, False, 1, 0), (32, 2, False, False, 1, 0), (32, 8, False, False, 1, 0), (64, 64, False, False, 1, 0),
     (16, 4, True, False, 1, 0), (32, 2, True, False, 1, 0), (64, 2, True, False, 1, 0), (32, 4, False, False, 1, 0),
     (16, 1, False, True, 1, 0), (8, 1, False, True, 1, 0), (64, 2, True, False, 4, 0), (16, 4, False, False, 3, 0),
-    (64, 2, False, False, 8, 4), (32, 4, False, False, 1, 8), (16, 2, False, False, 3, 16)])
+    (64, 2, False, False, 8, 4), (32, 4, False, False, 1, 8), (16, 2, False, False, 3, 16), (64, 2, True, False, 8, -2),
+    (32, 4, True, False, 1, -3)])
 @pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
                                   Case(150, 4, z=False, D=False, bias=False, softplus=False),
                                   Case(300, 1, last=False, groups=4)], ids=str)
 def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts, by_state, prefetch, piece, case):
     """The CUDA schedule (one thread per (chunk, channel), carries across chunks; 64x2 with kept sub-chunk starts
     is the CUDA default, whose shuffles and thread pairs only run on CUDA), run on the CPU. With pieces, the
-    forward saves a state every ``piece`` steps, at steps the prefetched output pass reaches mid-group too."""
+    forward saves a state every ``piece`` steps, at steps the prefetched output pass reaches mid-group too; a
+    negative ``piece`` is -keep_every instead (a kept start every that many sub-chunks)."""
     from unilion.kernels.selective_scan import warp
 
-    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, prefetch=prefetch, piece=piece)
+    plan = warp.Plan(True, chunk, sub, keep_starts=keep_starts, by_state=by_state, prefetch=prefetch,
+                     piece=max(piece, 0), keep_every=max(-piece, 1))
     check_plan_against_reference(plan, case, torch.device("cpu"))
 
 
@@ -173,7 +176,8 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
                                      dict(shuffle=True, split=4, keep_starts=True, partials=True),
                                      dict(shuffle=True, split=2, keep_starts=True, backward_registers=96),
                                      dict(shuffle=True, split=2, piece=4, prefetch=8),
-                                     dict(shuffle=True, split=2, piece=16, partials=True, backward_registers=128)],
+                                     dict(shuffle=True, split=2, piece=16, partials=True, backward_registers=128),
+                                     dict(shuffle=True, split=2, keep_starts=True, keep_every=2, prefetch=8)],
                          ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
                                   Case(40, 2, groups=2, batch=1, dim=64), Case(33, 16, batch=1, dim=4)], ids=str)
@@ -595,7 +599,10 @@ def test_backward_register_cap_reaches_the_cuda_kernel():
                                              (dict(piece=6), "piece"), (dict(piece=3), "piece"),
                                              (dict(chunk=64, sub=2, piece=64), "piece"),
                                              (dict(piece=4, parallel=False), "piece"),
-                                             (dict(piece=4, by_state=True), "piece")], ids=str)
+                                             (dict(piece=4, by_state=True), "piece"),
+                                             (dict(keep_every=2), "keep_every"),
+                                             (dict(keep_every=9, keep_starts=True), "keep_every"),
+                                             (dict(keep_every=2, keep_starts=True, piece=4), "keep_every")], ids=str)
 def test_warp_plan_rejects_bad_schedules(options, message):
     from unilion.kernels.selective_scan import warp
 

@@ -85,6 +85,8 @@ class Plan:
     backward_registers: int = 0  # CUDA chunk_backward: a register cap (``__maxnreg__``; 0: the compiler's choice,
     #                              153 for the default plan's other settings, so 12 warps an SM): fewer registers,
     #                              more warps, spills (the CUDA default: BACKWARD_REGISTERS_CUDA)
+    keep_every: int = 1  # with keep_starts: a sub-chunk start is kept every ``keep_every`` sub-chunks (1 / keep_every
+    #                      of the local memory); the starts between are recomputed from it in the reverse walk
     piece: int = 0  # chunk-parallel: the forward saves the state every ``piece`` steps (chunk / piece states a chunk,
     #               memory O(batch dim N L / piece)) and ``chunk_backward`` walks a chunk piece by piece, the piece's
     #               piece / sub sub-chunk starts held in registers (its loops unrolled), where ``keep_starts`` keeps
@@ -103,6 +105,10 @@ class Plan:
             raise ValueError(f"plan: prefetch must be in [1, 16], got {self.prefetch}")
         if self.backward_registers and not 32 <= self.backward_registers <= 255:
             raise ValueError(f"plan: backward_registers must be 0 or in [32, 255], got {self.backward_registers}")
+        if self.keep_every != 1 and not (self.keep_starts and self.parallel and not self.piece and not self.by_state
+                                         and 2 <= self.keep_every <= 8):
+            raise ValueError(f"plan: keep_every ({self.keep_every}) other than 1 needs keep_starts on the chunk-parallel "
+                             f"schedule without piece or by_state, and must be in [2, 8]")
         if self.piece and not (self.parallel and not self.by_state and self.chunk % self.piece == 0
                                and self.piece % self.sub == 0 and self.piece // self.sub <= 16):
             raise ValueError(f"plan: piece ({self.piece}) needs the chunk-parallel schedule without by_state, must "
@@ -160,7 +166,7 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
              shuffle: bool = False, split: int = 1, prefetch: int = 1, partials: bool = False,
-             backward_registers: int = 0, piece: int = 0) -> types.SimpleNamespace:
+             backward_registers: int = 0, piece: int = 0, every: int = 1) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -186,6 +192,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     pieces = chunk // piece if piece else 1  # states the chunk-parallel forward saves a chunk (Plan.piece)
     piece_subs = piece // sub if piece else 1
     piece_states = wp.types.matrix(shape=(piece_subs, pn), dtype=scalar)
+    every_states = wp.types.matrix(shape=(-(-nsub // every), pn), dtype=scalar)  # Plan.keep_every
     scalar2 = wp.types.vector(length=2, dtype=scalar)
     pre_steps = wp.types.vector(length=prefetch, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
@@ -929,10 +936,32 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         h = advance_sub(h, p0 + s * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
                 for sr in range(piece_subs):
                     s = piece_subs - 1 - sr
-                    carry, dA_acc, dD_acc, dbias_acc = reverse_sub(p0 + s * sub, kept[s], carry, dA_acc, dD_acc, dbias_acc, t1, share, tid,
-                                         base, bc, a, dd, db, use_softplus, u, pu, delta, pdelta, Bt, Ct, z,
-                                         pz, dout, pdout, dz, pdz, du, pdu, ddelta, pddelta, dBt, dCt, dB_flat,
-                                         dC_flat)
+                    carry, dA_acc, dD_acc, dbias_acc = reverse_sub(
+                        p0 + s * sub, kept[s], carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd, db,
+                        use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu, ddelta,
+                        pddelta, dBt, dCt, dB_flat, dC_flat)
+        elif wp.static(keep_starts and every > 1):
+            # a start kept every ``every`` sub-chunks (1 / every of the local memory), the ones between recomputed
+            # from it: (every - 1) / 2 sub-chunks of steps more a sub-chunk
+            spans = (t1 - t0 + every * sub - 1) // (every * sub)  # runtime trip counts: these loops stay rolled
+            kept_starts = every_states()
+            h = states[at * split + share]
+            for g in range(spans):
+                kept_starts[g] = h
+                for j in range(every):
+                    h = advance_sub(h, t0 + (g * every + j) * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db,
+                                    use_softplus)
+            for gr in range(spans):
+                g0 = t0 + (spans - 1 - gr) * every * sub
+                for jr in range(every):
+                    j = every - 1 - jr
+                    h = kept_starts[spans - 1 - gr]
+                    for q in range(j):
+                        h = advance_sub(h, g0 + q * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
+                    carry, dA_acc, dD_acc, dbias_acc = reverse_sub(
+                        g0 + j * sub, h, carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd, db,
+                        use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu, ddelta,
+                        pddelta, dBt, dCt, dB_flat, dC_flat)
         else:
             subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
             starts = psub_states()
@@ -950,9 +979,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     h = states[at * split + share]  # reloaded per sub-chunk (L1) rather than held in 16 registers
                     for t in range(t0, s0):
                         h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
-                carry, dA_acc, dD_acc, dbias_acc = reverse_sub(s0, h, carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd,
-                                     db, use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz,
-                                     du, pdu, ddelta, pddelta, dBt, dCt, dB_flat, dC_flat)
+                carry, dA_acc, dD_acc, dbias_acc = reverse_sub(
+                    s0, h, carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd, db, use_softplus, u, pu,
+                    delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu, ddelta, pddelta, dBt, dCt, dB_flat,
+                    dC_flat)
         dA_rows[at * split + share] = dA_acc
         if share == 0:
             dD_rows[at] = dD_acc
@@ -1200,7 +1230,7 @@ def _schedule(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, z: torch.Tensor
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
                   plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0,
-                  plan.piece if plan.parallel else 0)
+                  plan.piece if plan.parallel else 0, plan.keep_every if plan.parallel else 1)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     return ks, [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
 
