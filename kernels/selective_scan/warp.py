@@ -886,11 +886,12 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                        dD_rows: wp.array(dtype=scalar), dbias_rows: wp.array(dtype=scalar),
                        strides: wp.array(dtype=wp.vec3i)):
         """Parallel backward, pass 3: each (chunk, channel) walks its chunk in reverse from the carry entering
-        it (``carries``, from ``carry_states``), one sub-chunk of ``sub`` steps at a time: the sub-chunk's start
-        state is recomputed from the chunk's saved start, its ``sub`` states are kept in registers (the
-        sub-chunk loops are unrolled, so the state rows have constant indices), the decays and pointwise
-        factors are recomputed per step. No thread-local arrays, so nothing goes to local memory on CUDA.
-        With ``split`` 2, two adjacent threads share a (chunk, channel), each with half of the states (N-rows
+        it (``carries``, from ``carry_states``), one sub-chunk of ``sub`` steps at a time (``reverse_sub``: its
+        ``sub`` states in registers). The sub-chunk's start state comes from one of three walks: recomputed from
+        the chunk's saved start each time (quadratic in chunk / sub); kept from one forward pass over the chunk
+        (``keep_starts``, thread-local memory; ``keep_every`` keeps one every that many sub-chunks and recomputes
+        the rest); or, with ``piece``, from the state the forward saved at the piece's start, the piece's starts
+        held in registers. With ``split`` 2, two adjacent threads share a (chunk, channel), each with half of the states (N-rows
         of A, B, C, states, carries and dA seen as two half rows): the sums over the states are completed
         with one shuffle, and the first of the two writes the per-step gradients."""
         tid = wp.tid()  # read once: on CUDA it divides the launch index by the launch bounds
