@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import re
 import statistics
 import time
 from collections.abc import Callable
@@ -96,6 +95,29 @@ def cases(backend: str, shape: list[int], device: str, dtype: torch.dtype, layou
     return {"forward": fwd, "fwd+bwd": fwd_bwd, "backward": bwd}
 
 
+def api_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype, layout: str,
+                   caller_thread: bool) -> dict[str, dict[str, Callable[[], None]]]:
+    """The Warp backend's API calls (``cases``) under other default plans (``warp.use_plan``): rows
+    ``api[PLAN]``, and ``api@caller[PLAN]`` with the engine on the calling thread."""
+    from unilion.kernels.selective_scan import warp as warp_scan
+
+    calls: dict[str, dict[str, Callable[[], None]]] = {}
+    for name in plans:
+        plan = parse_plan(name)
+        for label, engine_threads in (("api", True), ("api@caller", False))[:2 if caller_thread else 1]:
+            with warp_scan.use_plan(plan):  # the kept forward of the backward row runs under it too
+                by_phase = cases("warp", shape, device, dtype, layout, engine_threads)
+
+            def under(fn: Callable[[], None], plan: Any = plan) -> Callable[[], None]:
+                def call() -> None:
+                    with warp_scan.use_plan(plan):
+                        fn()
+                return call
+
+            calls[f"{label}[{name}]"] = {phase: under(fn) for phase, fn in by_phase.items()}
+    return calls
+
+
 def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
     """Bytes each pass must move at least, per phase."""
     batch, dim, length, n = shape
@@ -104,32 +126,11 @@ def min_bytes(shape: list[int], itemsize: int) -> dict[str, int]:
     return {"forward": fwd, "fwd+bwd": fwd + bwd, "backward": bwd}
 
 
-PLAN_FLAGS = "afsbwpqr"
-
-
 def parse_plan(name: str) -> Any:
-    """A Warp ``Plan`` from its bench name: ``seq`` (one thread per channel) or ``CHUNKxSUB`` (chunk-parallel),
-    then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep the sub-chunk starts, b backward state by
-    state, w dB/dC block sums by warp shuffles, p two threads per (chunk, channel) in the chunk-parallel backward
-    (needs w; q four), r per-warp dB/dC slices instead of atomics (``Plan.partials``; needs w); then ``eN``: the
-    forward's output pass loads N
-    steps ahead (``Plan.prefetch``); then ``mN``: chunk_backward capped at N registers (``Plan.backward_registers``);
-    then ``kN``: the forward saves a state every N steps, chunk_backward holds a piece's sub-chunk starts in registers
-    (``Plan.piece``); then ``gN``: a kept sub-chunk start every N sub-chunks (``Plan.keep_every``)."""
+    """A Warp ``Plan`` from its bench name (``Plan.from_name``)."""
     from unilion.kernels.selective_scan import warp as warp_scan
 
-    match = re.fullmatch(rf"(seq|\d+x\d+)([{PLAN_FLAGS}]*)(?:e(\d+))?(?:m(\d+))?(?:k(\d+))?(?:g(\d+))?", name)
-    if match is None:
-        raise ValueError(f"plan name {name!r}: expected seq or CHUNKxSUB, flags from {PLAN_FLAGS!r}, optional eN, "
-                         f"optional mN, optional kN, optional gN")
-    spec, flags, prefetch, registers, piece, every = match.groups()
-    chunk, sub = (warp_scan.CHUNK, warp_scan.SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
-    return warp_scan.Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
-                          keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
-                          split=4 if "q" in flags else 2 if "p" in flags else 1,
-                          partials="r" in flags, prefetch=int(prefetch or 1),
-                          backward_registers=int(registers or 0), piece=int(piece or 0),
-                          keep_every=int(every or 1))
+    return warp_scan.Plan.from_name(name)
 
 
 def warp_plan_calls(plans: list[str], shape: list[int], device: str, dtype: torch.dtype, layout: str = "contiguous"
@@ -206,10 +207,13 @@ def main() -> None:
     parser.add_argument("--caller-thread", action="store_true",
                         help="also time each backend's backward with the autograd engine on the calling thread "
                              "(rows 'BACKEND@caller'; set_multithreading_enabled(False))")
-    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[flags][eN]|seq",
-                        help="Warp schedules timed alone, named as parse_plan reads them (f fast math, a plain "
+    parser.add_argument("--warp-plans", nargs="*", default=[], metavar="CHUNKxSUB[flags][eN][mN][kN][gN]|seq",
+                        help="Warp schedules timed alone, named as Plan.from_name reads them (f fast math, a plain "
                              "atomics, s kept starts, b by state, w shuffles, p / q two / four threads per (chunk, "
-                             "channel), eN prefetch)")
+                             "channel), r partials; eN prefetch, mN register cap, kN piece, gN keep_every)")
+    parser.add_argument("--api-plans", nargs="*", default=[], metavar="PLAN",
+                        help="also time the Warp backend's API under these default plans (rows api[PLAN], and "
+                             "api@caller[PLAN] with --caller-thread)")
     args = parser.parse_args()
     dtype = getattr(torch, args.dtype)
     batch, dim, length, n = args.shape
@@ -220,6 +224,7 @@ def main() -> None:
         calls.update({f"{backend}@caller": cases(backend, args.shape, args.device, dtype, args.layout, False)
                       for backend in args.backends})
     calls.update(warp_plan_calls(args.warp_plans, args.shape, args.device, dtype, args.layout))
+    calls.update(api_plan_calls(args.api_plans, args.shape, args.device, dtype, args.layout, args.caller_thread))
     sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
     for _ in range(args.warmup):
         for by_phase in calls.values():
@@ -234,13 +239,14 @@ def main() -> None:
                 times.setdefault((backend, phase), []).append(time_ms(fn, args.device))
     phases = ["forward", "fwd+bwd", "backward"]
     moved = min_bytes(args.shape, torch.finfo(dtype).bits // 8)
-    print(f"{'backend':<14}" + "".join(f"{p + ' ms median / min (GB/s)':>36}" for p in phases))
+    width = max(14, *(len(label) + 1 for label in calls))
+    print(f"{'backend':<{width}}" + "".join(f"{p + ' ms median / min (GB/s)':>36}" for p in phases))
     for backend in calls:
         row = ""
         for p in phases:
             med = statistics.median(times[backend, p])
             row += f"{med:>19.3f} / {min(times[backend, p]):>7.3f} ({moved[p] / med / 1e6:>5.0f})"
-        print(f"{backend:<14}{row}")
+        print(f"{backend:<{width}}{row}")
     if args.kernel_times:
         kernel_breakdown(calls, args.device)
 

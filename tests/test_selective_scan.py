@@ -609,3 +609,25 @@ def test_warp_plan_rejects_bad_schedules(options, message):
     options = {"chunk": 64, "sub": 2, "parallel": True, **options}
     with pytest.raises(ValueError, match=message):
         warp.Plan(options.pop("parallel"), options.pop("chunk"), options.pop("sub"), **options)
+
+
+def test_warp_plan_names_and_the_chosen_default():
+    """``Plan.from_name`` reads the benches' names (the CUDA default is 64x2fswpe8m128); ``use_plan`` replaces every
+    device's default within its block and restores it after."""
+    from unilion.kernels.selective_scan import warp
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    with warp.use_plan(None):  # the built-in defaults, whatever UNILION_SCAN_PLAN says
+        assert warp.Plan.from_name("64x2fswpe8m128") == warp.Plan.for_device(cuda)
+        assert warp.Plan.from_name("seq") == warp.Plan.for_device(cpu)
+    named = warp.Plan.from_name("32x2fswre4m96k8")
+    assert (named.chunk, named.sub, named.partials, named.prefetch, named.backward_registers, named.piece) == (
+        32, 2, True, 4, 96, 8)
+    assert warp.Plan.from_name("64x2sg2").keep_every == 2
+    for bad in ("64x2z", "64", "64x2m128e8"):
+        with pytest.raises(ValueError, match="plan name"):
+            warp.Plan.from_name(bad)
+    before = warp.Plan.for_device(cpu)
+    with warp.use_plan(named):
+        assert warp.Plan.for_device(cpu) == named == warp.Plan.for_device(cuda)
+    assert warp.Plan.for_device(cpu) == before

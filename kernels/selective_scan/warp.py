@@ -39,10 +39,13 @@ rows of N-vectors; D, delta_bias (dim,).
 """
 
 # No ``from __future__ import annotations``: Warp evaluates kernel annotations, some of them closure types.
+import contextlib
 import dataclasses
 import functools
+import os
+import re
 import types
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any, NamedTuple
 
 import torch
@@ -116,8 +119,31 @@ class Plan:
                              f"sub-chunks")
 
     @staticmethod
+    def from_name(name: str) -> "Plan":
+        """A plan from its name (the benches' ``--warp-plans``, ``UNILION_SCAN_PLAN``): ``seq`` (one thread per
+        channel) or ``CHUNKxSUB`` (chunk-parallel), then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep
+        the sub-chunk starts, b backward state by state, w dB/dC block sums by warp shuffles, p / q two / four
+        threads per (chunk, channel) in the chunk-parallel backward (need w), r per-warp dB/dC slices instead of
+        atomics (``partials``; needs w); then optional ``eN`` (``prefetch``), ``mN`` (``backward_registers``), ``kN``
+        (``piece``), ``gN`` (``keep_every``), in that order. E.g. the CUDA default is ``64x2fswpe8m128``."""
+        match = re.fullmatch(rf"(seq|\d+x\d+)([{_PLAN_FLAGS}]*)(?:e(\d+))?(?:m(\d+))?(?:k(\d+))?(?:g(\d+))?", name)
+        if match is None:
+            raise ValueError(f"plan name {name!r}: expected seq or CHUNKxSUB, flags from {_PLAN_FLAGS!r}, then "
+                             f"optional eN, mN, kN, gN")
+        spec, flags, prefetch, registers, piece, every = match.groups()
+        chunk, sub = (CHUNK, SUB_CPU) if spec == "seq" else map(int, spec.split("x"))
+        return Plan(spec != "seq", chunk, sub, fast_math="f" in flags, block_reduce="a" not in flags,
+                    keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
+                    split=4 if "q" in flags else 2 if "p" in flags else 1, partials="r" in flags,
+                    prefetch=int(prefetch or 1), backward_registers=int(registers or 0), piece=int(piece or 0),
+                    keep_every=int(every or 1))
+
+    @staticmethod
     def for_device(device: torch.device) -> "Plan":
-        """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU."""
+        """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU; or, on every
+        device, the plan ``use_plan`` set (initially the one named by ``UNILION_SCAN_PLAN``, if set)."""
+        if _chosen[0] is not None:
+            return _chosen[0]
         # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk
         # starts, warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100; its
         # register cap of 128 (from 153): 4.18 -> 3.86 ms (H100, 2026-12-14; caps of 112 and 96 gave 4.14, 4.28 ms)
@@ -132,6 +158,22 @@ class Plan:
     def saved_states(self, length: int) -> int:
         """States the forward saves a channel for the backward: one a chunk, or one a piece (``piece``)."""
         return self.chunks(length) * (self.chunk // self.piece if self.parallel and self.piece else 1)
+
+_PLAN_FLAGS = "afsbwpqr"
+_chosen: list[Plan | None] = [Plan.from_name(os.environ["UNILION_SCAN_PLAN"]) if os.environ.get("UNILION_SCAN_PLAN")
+                              else None]
+
+
+@contextlib.contextmanager
+def use_plan(plan: Plan | None) -> Iterator[None]:
+    """Within the block, ``plan`` replaces every device's default plan (None: the defaults). A call's forward and
+    its backward must run under the same plan: the saved states' layout depends on it."""
+    previous, _chosen[0] = _chosen[0], plan
+    try:
+        yield
+    finally:
+        _chosen[0] = previous
+
 
 # x from the lane ``lane ^ lanes`` of the warp (CUDA; the CPU never calls it: its launches are one thread wide)
 _SHFL_XOR = """
