@@ -92,8 +92,9 @@ class Plan:
     #                      of the local memory); the starts between are recomputed from it in the reverse walk
     piece: int = 0  # chunk-parallel: the forward saves the state every ``piece`` steps (chunk / piece states a chunk,
     #               memory O(batch dim N L / piece)) and ``chunk_backward`` walks a chunk piece by piece, the piece's
-    #               piece / sub sub-chunk starts held in registers (its loops unrolled), where ``keep_starts`` keeps
-    #               a chunk's starts in local memory (2 KB of traffic a thread at 64x2 on CUDA); 0: off
+    #               piece / sub sub-chunk starts held in registers (constant rows, read by selects), where
+    #               ``keep_starts`` keeps a chunk's starts in local memory (2 KB of traffic a thread at 64x2 on
+    #               CUDA); 0: off
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
     #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
     #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
@@ -110,8 +111,8 @@ class Plan:
             raise ValueError(f"plan: backward_registers must be 0 or in [32, 255], got {self.backward_registers}")
         if self.keep_every != 1 and not (self.keep_starts and self.parallel and not self.piece and not self.by_state
                                          and 2 <= self.keep_every <= 8):
-            raise ValueError(f"plan: keep_every ({self.keep_every}) other than 1 needs keep_starts on the chunk-parallel "
-                             f"schedule without piece or by_state, and must be in [2, 8]")
+            raise ValueError(f"plan: keep_every ({self.keep_every}) other than 1 needs keep_starts on the "
+                             f"chunk-parallel schedule without piece or by_state, and must be in [2, 8]")
         if self.piece and not (self.parallel and not self.by_state and self.chunk % self.piece == 0
                                and self.piece % self.sub == 0 and self.piece // self.sub <= 16):
             raise ValueError(f"plan: piece ({self.piece}) needs the chunk-parallel schedule without by_state, must "
@@ -560,6 +561,14 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return x
 
     @wp.func(inline=True)
+    def pick_row(kept: piece_states, s: int) -> pvec:
+        """Row ``s`` (a runtime index) of ``kept``, by selects over the constant rows: registers."""
+        h = kept[0]
+        for i in range(1, piece_subs):
+            h = wp.where(s == i, kept[i], h)
+        return h
+
+    @wp.func(inline=True)
     def advance_sub(h: pvec, s0: int, t1: int, delta: wp.array(dtype=scalar), pdelta: wp.vec2i,
                     u: wp.array(dtype=scalar), pu: wp.vec2i, Bt: wp.array(dtype=pvec), bc: int, a: pvec, db: scalar,
                     use_softplus: int) -> pvec:
@@ -933,9 +942,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         the chunk's saved start each time (quadratic in chunk / sub); kept from one forward pass over the chunk
         (``keep_starts``, thread-local memory; ``keep_every`` keeps one every that many sub-chunks and recomputes
         the rest); or, with ``piece``, from the state the forward saved at the piece's start, the piece's starts
-        held in registers. With ``split`` 2, two adjacent threads share a (chunk, channel), each with half of the states (N-rows
-        of A, B, C, states, carries and dA seen as two half rows): the sums over the states are completed
-        with one shuffle, and the first of the two writes the per-step gradients."""
+        held in registers. With ``split`` 2, two adjacent threads share a (chunk, channel), each with half of the
+        states (N-rows of A, B, C, states, carries and dA seen as two half rows): the sums over the states are
+        completed with one shuffle, and the first of the two writes the per-step gradients."""
         tid = wp.tid()  # read once: on CUDA it divides the launch index by the launch bounds
         share = tid % split
         item = work_item(tid // split, batch, dim, length, batch_major, 1)
@@ -966,23 +975,25 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         t1 = span[1]
         if wp.static(piece > 0):
             # piece by piece in reverse, from the state the forward saved at the piece's start: the piece's
-            # sub-chunk starts are held in registers (its loops unrolled: constant indices), none in local memory
+            # sub-chunk starts are held in registers (written by the unrolled keep pass at constant rows, read by
+            # the rolled reverse walk through selects), none in local memory
             npieces = (t1 - t0 + piece - 1) // piece  # a runtime trip count: this loop stays rolled
             for pr in range(npieces):
                 p = npieces - 1 - pr
                 p0 = t0 + p * piece
                 h = states[(at * pieces + p) * split + share]
                 kept = piece_states()
-                for s in range(piece_subs):
+                here = wp.min(piece_subs, (t1 - p0 + sub - 1) // sub)  # a runtime count: the reverse walk stays rolled
+                for s in range(piece_subs):  # unrolled: constant rows (steps past the chunk's end are no-ops)
                     kept[s] = h
                     if s < piece_subs - 1:
                         h = advance_sub(h, p0 + s * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
-                for sr in range(piece_subs):
-                    s = piece_subs - 1 - sr
+                for sr in range(here):
+                    s = here - 1 - sr
                     carry, dA_acc, dD_acc, dbias_acc = reverse_sub(
-                        p0 + s * sub, kept[s], carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd, db,
-                        use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu, ddelta,
-                        pddelta, dBt, dCt, dB_flat, dC_flat)
+                        p0 + s * sub, pick_row(kept, s), carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc,
+                        a, dd, db, use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu,
+                        ddelta, pddelta, dBt, dCt, dB_flat, dC_flat)
         elif wp.static(keep_starts and every > 1):
             # a start kept every ``every`` sub-chunks (1 / every of the local memory), the ones between recomputed
             # from it: (every - 1) / 2 sub-chunks of steps more a sub-chunk
