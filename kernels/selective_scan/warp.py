@@ -160,6 +160,7 @@ class Plan:
         """States the forward saves a channel for the backward: one a chunk, or one a piece (``piece``)."""
         return self.chunks(length) * (self.chunk // self.piece if self.parallel and self.piece else 1)
 
+
 _PLAN_FLAGS = "afsbwpqr"
 _chosen: list[Plan | None] = [Plan.from_name(os.environ["UNILION_SCAN_PLAN"]) if os.environ.get("UNILION_SCAN_PLAN")
                               else None]
@@ -326,7 +327,8 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
 
     # A decay exp(dt a) as the kernels compute it: on CUDA exp2(dt a2) with a2 = a log2(e), scaled once per
     # thread; elsewhere exp(dt a2) with a2 = a. chunk_backward takes exp2((dt log2(e)) a) instead: one multiply
-    # more a step, 8 registers fewer (no scaled copy of A), 10 SASS instructions a step fewer at its register cap
+    # more a step, 8 registers fewer (no scaled copy of A); at its register cap 378 -> 373.5 SASS instructions a
+    # step and 1128 -> 1096 B of stack (sm_90, with the shared reverse walk; bench/RESULTS.md)
     vdecay = vector_map(exp2_native, vec, n, "vexp2_") if cuda else vexp
     pvdecay = vdecay if split == 1 else (vector_map(exp2_native, pvec, pn, "vexp2_") if cuda else pvexp)
     log2e = scalar(1.4426950408889634 if cuda else 1.0)
@@ -1238,7 +1240,8 @@ def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
 
 
 class Saved(NamedTuple):
-    """What ``forward`` keeps for ``backward``: the chunk start states (batch, dim, chunks, N), and B and C as the
+    """What ``forward`` keeps for ``backward``: the chunk start states (batch, dim, chunks, N; with ``Plan.piece``, the
+    piece start states, (batch, dim, chunks * chunk / piece, N)), and B and C as the
     contiguous (batch, groups, L, N) rows the kernels read (copies made by the forward, or views of B and C given
     time-major), so that the backward copies neither again. Rows left out (None) are made from B and C anew."""
 
