@@ -143,15 +143,10 @@ class Plan:
     def for_device(device: torch.device) -> "Plan":
         """The default plan of a device: chunk-parallel on CUDA, sequential over the chunks on the CPU; or, on every
         device, the plan ``use_plan`` set (initially the one named by ``UNILION_SCAN_PLAN``, if set)."""
-        if _chosen[0] is not None:
-            return _chosen[0]
-        # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk
-        # starts, warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100; its
-        # register cap of 128 (from 153): 4.18 -> 3.86 ms (H100, 2026-12-14; caps of 112 and 96 gave 4.14, 4.28 ms)
-        if device.type != "cuda":
-            return Plan(False, CHUNK, SUB_CPU)
-        return Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2, prefetch=PREFETCH_CUDA,
-                    backward_registers=BACKWARD_REGISTERS_CUDA)
+        chosen = _chosen[0]
+        if chosen is not None:
+            return chosen
+        return _DEFAULT_CUDA if device.type == "cuda" else _DEFAULT_CPU  # built once: a Plan's checks cost 2.5 us
 
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
@@ -161,6 +156,12 @@ class Plan:
         return self.chunks(length) * (self.chunk // self.piece if self.parallel and self.piece else 1)
 
 
+# fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk starts,
+# warp shuffles and two threads per (chunk, channel): chunk_backward 7.05 -> 4.0 ms on an H100; its register cap of
+# 128 (from 153): 4.18 -> 3.86 ms (H100, 2026-12-14; caps of 112 and 96 gave 4.14, 4.28 ms)
+_DEFAULT_CUDA = Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2,
+                     prefetch=PREFETCH_CUDA, backward_registers=BACKWARD_REGISTERS_CUDA)
+_DEFAULT_CPU = Plan(False, CHUNK, SUB_CPU)
 _PLAN_FLAGS = "afsbwpqr"
 _chosen: list[Plan | None] = [Plan.from_name(os.environ["UNILION_SCAN_PLAN"]) if os.environ.get("UNILION_SCAN_PLAN")
                               else None]
