@@ -245,7 +245,10 @@ def check_plan_against_reference(plan, case: Case, device: torch.device) -> None
     on_device = tuple(t.to(device) if isinstance(t, torch.Tensor) else t for t in args)
     out, last, saved = warp.forward(*on_device, True, plan)
     ref_out, ref_last, ref_saved = reference.forward(*args, True)
-    assert saved.states.shape == (case.batch, case.dim, plan.saved_states(case.length), case.n)
+    per_chunk = plan.chunk // plan.piece if plan.parallel and plan.piece else 1  # a state a piece, or a chunk
+    expected_states = math.ceil(case.length / plan.chunk) * per_chunk
+    assert saved.states.shape == (case.batch, case.dim, expected_states, case.n)
+    assert plan.saved_states(case.length) == expected_states
     assert rel_err(out.cpu(), ref_out) < 1e-12 and rel_err(last.cpu(), ref_last) < 1e-12
     g = torch.Generator().manual_seed(9)
     grad_out = torch.randn(out.shape, generator=g, dtype=torch.float64)
