@@ -229,7 +229,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     CHUNK = chunk  # noqa: N806 (a compile-time constant of the kernels below)
     nsub = CHUNK // sub
     sub_states = wp.types.matrix(shape=(nsub, n), dtype=scalar)
-    psub_states = sub_states if split == 1 else wp.types.matrix(shape=(nsub, pn), dtype=scalar)
     sub_rows = wp.types.matrix(shape=(sub, n), dtype=scalar)
     psub_rows = sub_rows if split == 1 else wp.types.matrix(shape=(sub, pn), dtype=scalar)
     chunk_steps = wp.types.vector(length=CHUNK, dtype=scalar)
@@ -237,7 +236,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     pieces = chunk // piece if piece else 1  # states the chunk-parallel forward saves a chunk (Plan.piece)
     piece_subs = piece // sub if piece else 1
     piece_states = wp.types.matrix(shape=(piece_subs, pn), dtype=scalar)
-    every_states = wp.types.matrix(shape=(-(-nsub // every), pn), dtype=scalar)  # Plan.keep_every
+    every_states = wp.types.matrix(shape=(-(-nsub // every), pn), dtype=scalar)  # kept starts (Plan.keep_every)
     scalar2 = wp.types.vector(length=2, dtype=scalar)
     pre_steps = wp.types.vector(length=prefetch, dtype=scalar)
     poly = scalar_name == "float32" and not cuda
@@ -390,14 +389,6 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         if use_softplus != 0:
             x = softplus1(x)
         return x
-
-    @wp.func(inline=True)
-    def step_state(delta: wp.array(dtype=scalar), pdelta: wp.vec2i, u: wp.array(dtype=scalar), pu: wp.vec2i,
-                   Bt: wp.array(dtype=pvec), bc: int, a: pvec, db: scalar, use_softplus: int, t: int, h: pvec
-                   ) -> pvec:
-        """h_t from h_(t-1) (``chunk_backward``'s share of the states; ``bc``: the row of step 0 in Bt)."""
-        dt = step_dt(delta, pdelta, t, db, use_softplus)
-        return wp.cw_mul(pvexp(dt * a), h) + (dt * u[ix(pu, t)]) * Bt[bc + t * split]
 
     @wp.func(inline=True)
     def work_item(tid: int, batch: int, dim: int, length: int, batch_major: int, parallel: int) -> wp.vec4i:
@@ -564,6 +555,13 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return x
 
     @wp.func(inline=True)
+    def keep_piece(kept: wp.array(dtype=vec), chunk_row: int, step: int, h: vec, save: int):
+        """The forward's state ``h`` before step ``step`` of chunk row ``chunk_row`` (b * dim + d) * chunks + k, kept
+        if ``save`` and the step starts a piece (``Plan.piece``)."""
+        if save != 0 and step % piece == 0:
+            kept[chunk_row * pieces + step // piece] = h
+
+    @wp.func(inline=True)
     def pick_row(kept: piece_states, s: int) -> pvec:
         """Row ``s`` (a runtime index) of ``kept``, by selects over the constant rows: registers."""
         h = kept[0]
@@ -700,8 +698,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     for j in range(prefetch):
                         if t + j < t1:
                             if wp.static(pieces > 1):
-                                if save != 0 and (t + j - t0) % piece == 0:
-                                    kept[(row * nchunks + k) * pieces + (t + j - t0) // piece] = h
+                                keep_piece(kept, row * nchunks + k, t + j - t0, h, save)
                             h = wp.cw_mul(vdecay(pdts[j] * a2), h) + (pdts[j] * pus[j]) * getv(Bt, bc + t + j)
                             y = wp.dot(getv(Ct, bc + t + j), h) + dd * pus[j]
                             if wp.static(gated):
@@ -719,8 +716,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             for t in range(t0, t1):
                 dt = zero
                 if wp.static(chunk_parallel and pieces > 1):
-                    if save != 0 and (t - t0) % piece == 0:
-                        kept[(row * nchunks + k) * pieces + (t - t0) // piece] = h
+                    keep_piece(kept, row * nchunks + k, t - t0, h, save)
                 if wp.static(chunk_parallel):
                     dt = step_dt(delta, pdelta, t, db, use_softplus)
                 else:
@@ -997,9 +993,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         p0 + s * sub, pick_row(kept, s), carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc,
                         a, dd, db, use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu,
                         ddelta, pddelta, dBt, dCt, dB_flat, dC_flat)
-        elif wp.static(keep_starts and every > 1):
-            # a start kept every ``every`` sub-chunks (1 / every of the local memory), the ones between recomputed
-            # from it: (every - 1) / 2 sub-chunks of steps more a sub-chunk
+        elif wp.static(keep_starts):
+            # one pass over the chunk keeps a sub-chunk start every ``every`` sub-chunks (thread-local memory); the
+            # reverse walk recomputes the ones between: (every - 1) / 2 sub-chunks of steps more a sub-chunk (none
+            # at every = 1)
             spans = (t1 - t0 + every * sub - 1) // (every * sub)  # runtime trip counts: these loops stay rolled
             kept_starts = every_states()
             h = states[at * split + share]
@@ -1019,23 +1016,13 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                         g0 + j * sub, h, carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd, db,
                         use_softplus, u, pu, delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu, ddelta,
                         pddelta, dBt, dCt, dB_flat, dC_flat)
-        else:
+        else:  # each sub-chunk's start recomputed from the chunk's saved start (quadratic in chunk / sub)
             subs = (t1 - t0 + sub - 1) // sub  # a runtime trip count: this loop stays rolled (code size, registers)
-            starts = psub_states()
-            if wp.static(keep_starts):
-                h = states[at * split + share]
-                for s in range(subs):
-                    starts[s] = h
-                    h = advance_sub(h, t0 + s * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
             for sr in range(subs):
                 s0 = t0 + (subs - 1 - sr) * sub
-                h = pvec()
-                if wp.static(keep_starts):
-                    h = starts[subs - 1 - sr]
-                else:
-                    h = states[at * split + share]  # reloaded per sub-chunk (L1) rather than held in 16 registers
-                    for t in range(t0, s0):
-                        h = step_state(delta, pdelta, u, pu, Bt, bc, a, db, use_softplus, t, h)
+                h = states[at * split + share]  # reloaded per sub-chunk (L1) rather than held in 16 registers
+                for s in range(subs - 1 - sr):
+                    h = advance_sub(h, t0 + s * sub, t1, delta, pdelta, u, pu, Bt, bc, a, db, use_softplus)
                 carry, dA_acc, dD_acc, dbias_acc = reverse_sub(
                     s0, h, carry, dA_acc, dD_acc, dbias_acc, t1, share, tid, base, bc, a, dd, db, use_softplus, u, pu,
                     delta, pdelta, Bt, Ct, z, pz, dout, pdout, dz, pdz, du, pdu, ddelta, pddelta, dBt, dCt, dB_flat,
@@ -1362,7 +1349,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
         keep_pieces = save_for_backward and ks.pieces > 1
-        kept = u.new_empty(batch, dim, nchunks * ks.pieces, n) if keep_pieces else states
+        kept = u.new_empty(batch, dim, plan.saved_states(length), n) if keep_pieces else states
         starts = _rows(states, ks.vec)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, int(keep_pieces), 1, *arrays, _span(out), _rows(last, ks.vec), starts,
