@@ -634,3 +634,22 @@ def test_warp_plan_names_and_the_chosen_default():
     with warp.use_plan(named):
         assert warp.Plan.for_device(cpu) == named == warp.Plan.for_device(cuda)
     assert warp.Plan.for_device(cpu) == before
+
+
+def test_warp_backward_refuses_states_saved_under_another_plan():
+    """A forward under a piece plan saves more states than the default backward reads (and the default forward
+    fewer than a piece backward reads): the backward raises instead of misreading them."""
+    from unilion.kernels.selective_scan import warp
+
+    case = Case(70, 4, batch=1, dim=4)
+    x = make_inputs(case, dtype=torch.float64, seed=5)
+    args = (x["u"], x["delta"], x["A"], x["B"].unsqueeze(1).contiguous(), x["C"].unsqueeze(1).contiguous(),
+            x["D"], x["z"], x["delta_bias"], case.softplus)
+    default, pieces = warp.Plan(True, 64, 2), warp.Plan(True, 64, 2, piece=8)
+    grad = torch.ones(1, 4, 70, dtype=torch.float64)
+    for forward_plan, backward_plan in ((pieces, default), (default, pieces)):
+        saved = warp.forward(*args, True, forward_plan)[2]
+        with pytest.raises(ValueError, match="saved: .* same plan"):
+            warp.backward(grad, None, *args, saved, backward_plan)
+    saved = warp.forward(*args, True, pieces)[2]
+    assert warp.backward(grad, None, *args, saved, pieces)[0].shape == (1, 4, 70)

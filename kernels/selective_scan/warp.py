@@ -1407,6 +1407,9 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     else:  # a bare states tensor (what forward returned before ``Saved``) is the states alone, not a sequence of rows
         saved = Saved(saved) if isinstance(saved, torch.Tensor) else Saved(*saved)
     states, (bt, ct) = saved.states, saved.rows(B, C)
+    if states.shape[2] != plan.saved_states(length):  # a forward under another plan (``use_plan``): rows misread
+        raise ValueError(f"saved: {states.shape[2]} saved states a channel, but this backward's plan reads "
+                         f"{plan.saved_states(length)}: run the forward and the backward under the same plan")
     nchunks = plan.chunks(length)
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
