@@ -653,3 +653,30 @@ def test_warp_backward_refuses_states_saved_under_another_plan():
             warp.backward(grad, None, *args, saved, backward_plan)
     saved = warp.forward(*args, True, pieces)[2]
     assert warp.backward(grad, None, *args, saved, pieces)[0].shape == (1, 4, 70)
+
+
+def test_warp_piece_states_are_read_by_their_logical_layout():
+    """A piece plan's forward keeps its states as a (batch, dim, states, N) view of piece-major memory (the layout its
+    kernels store and load contiguously); the backward reads any tensor of that logical shape: a contiguous copy of
+    the states, or states edited in place, give what their values say."""
+    from unilion.kernels.selective_scan import warp
+
+    case = Case(130, 4, batch=2, dim=4)
+    x = make_inputs(case, dtype=torch.float64, seed=7)
+    args = (x["u"], x["delta"], x["A"], x["B"].unsqueeze(1).contiguous(), x["C"].unsqueeze(1).contiguous(),
+            x["D"], x["z"], x["delta_bias"], case.softplus)
+    plan = warp.Plan(True, 64, 2, piece=8)
+    saved = warp.forward(*args, True, plan)[2]
+    assert saved.states.shape == (2, 4, plan.saved_states(130), 4) and not saved.states.is_contiguous()
+    grad = torch.randn(2, 4, 130, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    as_saved = warp.backward(grad, None, *args, saved, plan)
+    copied = warp.backward(grad, None, *args, saved._replace(states=saved.states.contiguous()), plan)
+    for a, b in zip(as_saved, copied):
+        assert (a is None and b is None) or torch.equal(a, b)
+    # one state of channel (1, 2) zeroed: only that channel's ddelta (which reads the states) changes, so rows are
+    # not mixed up between channels
+    edited = saved.states.clone()
+    edited[1, 2, 3] = 0.0
+    ddelta = warp.backward(grad, None, *args, saved._replace(states=edited), plan)[1]
+    changed = (ddelta != as_saved[1]).any(-1)
+    assert changed[1, 2] and changed.sum() == 1

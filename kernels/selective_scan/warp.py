@@ -555,11 +555,18 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return x
 
     @wp.func(inline=True)
-    def keep_piece(kept: wp.array(dtype=vec), chunk_row: int, step: int, h: vec, save: int):
-        """The forward's state ``h`` before step ``step`` of chunk row ``chunk_row`` (b * dim + d) * chunks + k, kept
-        if ``save`` and the step starts a piece (``Plan.piece``)."""
+    def piece_state_row(piece_index: int, row: int, channels: int) -> int:
+        """Row of channel row ``row``'s state at piece ``piece_index`` (k * pieces + p) in the piece states: laid
+        out (pieces of all chunks, batch * dim, N), channels innermost (``_piece_states``)."""
+        return piece_index * channels + row
+
+    @wp.func(inline=True)
+    def keep_piece(kept: wp.array(dtype=vec), k: int, row: int, channels: int, step: int, h: vec, save: int):
+        """The forward's state ``h`` of channel row ``row`` (b * dim + d) before step ``step`` of chunk ``k``, kept if
+        ``save`` and the step starts a piece (``Plan.piece``). Piece-major rows (``piece_state_row``): the threads
+        of a warp (adjacent channels) store one contiguous run, not a row each a chunk row's pieces apart."""
         if save != 0 and step % piece == 0:
-            kept[chunk_row * pieces + step // piece] = h
+            kept[piece_state_row(k * pieces + step // piece, row, channels)] = h
 
     @wp.func(inline=True)
     def pick_row(kept: piece_states, s: int) -> pvec:
@@ -698,7 +705,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     for j in range(prefetch):
                         if t + j < t1:
                             if wp.static(pieces > 1):
-                                keep_piece(kept, row * nchunks + k, t + j - t0, h, save)
+                                keep_piece(kept, k, row, batch * dim, t + j - t0, h, save)
                             h = wp.cw_mul(vdecay(pdts[j] * a2), h) + (pdts[j] * pus[j]) * getv(Bt, bc + t + j)
                             y = wp.dot(getv(Ct, bc + t + j), h) + dd * pus[j]
                             if wp.static(gated):
@@ -716,7 +723,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             for t in range(t0, t1):
                 dt = zero
                 if wp.static(chunk_parallel and pieces > 1):
-                    keep_piece(kept, row * nchunks + k, t - t0, h, save)
+                    keep_piece(kept, k, row, batch * dim, t - t0, h, save)
                 if wp.static(chunk_parallel):
                     dt = step_dt(delta, pdelta, t, db, use_softplus)
                 else:
@@ -977,10 +984,14 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             # sub-chunk starts are held in registers (written by the unrolled keep pass at constant rows, read by
             # the rolled reverse walk through selects), none in local memory
             npieces = (t1 - t0 + piece - 1) // piece  # a runtime trip count: this loop stays rolled
+            channels = batch * dim
             for pr in range(npieces):
                 p = npieces - 1 - pr
                 p0 = t0 + p * piece
-                h = states[(at * pieces + p) * split + share]
+                state_row = at  # piece = chunk: the chunk start states (batch, dim, chunks, N)
+                if wp.static(pieces > 1):
+                    state_row = piece_state_row(item[2] * pieces + p, row, channels)
+                h = states[state_row * split + share]
                 kept = piece_states()
                 here = wp.min(piece_subs, (t1 - p0 + sub - 1) // sub)  # a runtime count: the reverse walk stays rolled
                 for s in range(piece_subs):  # unrolled: constant rows (steps past the chunk's end are no-ops)
@@ -1243,6 +1254,20 @@ class Saved(NamedTuple):
                 _transposed_rows(C) if self.c_rows is None else self.c_rows)
 
 
+def _piece_states(u: torch.Tensor, count: int, n: int) -> torch.Tensor:
+    """Storage for the piece start states a ``Plan.piece`` forward saves: (batch, dim, count, N), a view of
+    (count, batch, dim, N) memory, the kernels' piece-major rows (``piece_state_row``), so that a warp's stores and
+    loads of them are contiguous."""
+    batch, dim = u.shape[:2]
+    return u.new_empty(count, batch, dim, n).permute(1, 2, 0, 3)
+
+
+def _piece_major(states: torch.Tensor) -> torch.Tensor:
+    """(batch, dim, count, N) piece states as the (count, batch, dim, N) rows the kernels index (a copy only for
+    states not laid out by ``_piece_states``)."""
+    return states.permute(2, 0, 1, 3)
+
+
 def _per_step(t: torch.Tensor | None, plan: Plan) -> torch.Tensor | None:
     """A per-step (batch, dim, L) input as the kernels take it: any strides under the chunk-parallel schedule,
     contiguous under the sequential one."""
@@ -1349,11 +1374,11 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
         keep_pieces = save_for_backward and ks.pieces > 1
-        kept = u.new_empty(batch, dim, plan.saved_states(length), n) if keep_pieces else states
+        kept = _piece_states(u, plan.saved_states(length), n) if keep_pieces else states
         starts = _rows(states, ks.vec)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, int(keep_pieces), 1, *arrays, _span(out), _rows(last, ks.vec), starts,
-                 _rows(kept, ks.vec) if keep_pieces else starts, strides], u)
+                 _rows(_piece_major(kept), ks.vec) if keep_pieces else starts, strides], u)
         states = kept
     else:
         ks, sizes, arrays, (bt, ct) = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
@@ -1449,7 +1474,8 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
 
             warp_runtime.launch(ks.chunk_backward, channels * nchunks * split,
                                 [*sizes, arrays[0], arrays[1], shares(A), shares(bt), shares(ct), *arrays[5:],
-                                 shares(states), dout, shares(carries), *spans, shares(dBt), shares(dCt), *sums[:2],
+                                 shares(_piece_major(states) if ks.pieces > 1 else states), dout, shares(carries),
+                                 *spans, shares(dBt), shares(dCt), *sums[:2],
                                  shares(dA_rows), *sums[2:], strides],
                                 like=u, block_dim=ks.block_dim or None)
             if ks.partials:
