@@ -1,6 +1,6 @@
 """Where the host time of a call goes, function by function, without a profiler (CUPTI inflates CUDA API times).
 
-    python bench/host_stamps.py [--device cuda] [--ops lift scan] [--repeat 20]
+    python bench/host_stamps.py [--device cuda] [--ops lift scan map] [--repeat 20] [--caller-thread]
 
 Each named function is wrapped by a timer (``time.perf_counter`` at entry and exit, inclusive of what it calls, and
 of any wait on the GPU inside it) for the duration of the run; the call is synchronised before and after each repeat.
@@ -10,7 +10,9 @@ through that lookup are counted.
 
 Workloads as ``backward_breakdown.py``: the lift at batch 1 (forward under no_grad, and fwd+bwd through
 ``autograd.grad``); the scan on the paper's first block (forward and fwd+bwd through ``autograd.grad``); ``map``:
-subm's kernel-map build on issue 4's LiDAR scene (``bench_subm_conv.workload``, 1e5 voxels kept at 0.35).
+subm's kernel-map build on issue 4's LiDAR scene (``bench_subm_conv.workload``, 1e5 voxels kept at 0.35), alone and
+right after a subm fwd+bwd. ``--caller-thread`` runs every case with a backward once more with the autograd engine on
+the calling thread.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import math
 import statistics
 import time
 from collections.abc import Callable, Iterator
@@ -172,10 +175,48 @@ def map_targets() -> dict[str, Target]:
 
 
 def map_cases(device: str) -> dict[str, Callable[[], object]]:
+    """The map alone, and the map right after a subm fwd+bwd (as ``bench_subm_conv`` interleaves its calls): its
+    stamps then say whether the calls around it slow it down."""
     subm_conv = importlib.import_module("unilion.autograd.subm_conv")
     coords = subm_bench.workload(100_000, 0.35)[0].to(device)
-    return {"subm kernel map (issue 4's scene)":
-            lambda: subm_conv.build_kernel_map(coords, subm_bench.SPATIAL_SHAPE, 3, backend="warp")}
+    gen = torch.Generator().manual_seed(1)
+    channels = subm_bench.CHANNELS
+    features = torch.randn(coords.shape[0], channels, generator=gen)
+    weight = torch.randn(3, 3, 3, channels, channels, generator=gen) / math.sqrt(27 * channels)
+
+    def build() -> object:
+        return subm_conv.build_kernel_map(coords, subm_bench.SPATIAL_SHAPE, 3, backend="warp")
+
+    kmap = build()
+    x = features.to(device).requires_grad_()
+    w = weight.to(device).requires_grad_()
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+
+    def after_fwd_bwd() -> object:
+        out = subm_conv.subm_conv3d(x, kmap, w, backend="warp")
+        torch.autograd.grad(out, (x, w), torch.ones_like(out))
+        sync()
+        return build()
+
+    return {"subm kernel map (issue 4's scene)": build,
+            "subm fwd+bwd, then the kernel map (the bench's order; stamps of the map only)": after_fwd_bwd}
+
+
+def on_calling_thread(call: Callable[[], object]) -> Callable[[], object]:
+    """``call`` with the autograd engine on the calling thread (no hand-off to its CUDA device thread)."""
+    def wrapped() -> object:
+        with torch.autograd.set_multithreading_enabled(False):
+            return call()
+    return wrapped
+
+
+def with_caller_thread(cases: dict[str, Callable[[], object]], enabled: bool) -> dict[str, Callable[[], object]]:
+    """``cases``, and where ``enabled`` each one with a backward once more on the calling thread."""
+    if not enabled:
+        return cases
+    extra = {f"{label}, engine on the calling thread": on_calling_thread(call) for label, call in cases.items()
+             if "bwd" in label}
+    return {**cases, **extra}
 
 
 def main() -> None:
@@ -184,17 +225,19 @@ def main() -> None:
     parser.add_argument("--ops", nargs="+", default=["lift", "scan"], choices=["lift", "scan", "map"])
     parser.add_argument("--scan-shape", type=int, nargs=4, default=[37, 256, 4096, 16])
     parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--caller-thread", action="store_true",
+                        help="also run each case with a backward under set_multithreading_enabled(False)")
     args = parser.parse_args()
     name = torch.cuda.get_device_name() if args.device == "cuda" else args.device
     print(f"host stamps on {name}")
     if "lift" in args.ops:
-        for label, call in lift_cases(args.device).items():
+        for label, call in with_caller_thread(lift_cases(args.device), args.caller_thread).items():
             run(label, call, lift_targets(), args.repeat, args.device)
     if "scan" in args.ops:
-        for label, call in scan_cases(args.device, args.scan_shape).items():
+        for label, call in with_caller_thread(scan_cases(args.device, args.scan_shape), args.caller_thread).items():
             run(label, call, scan_targets(), args.repeat, args.device)
     if "map" in args.ops:
-        for label, call in map_cases(args.device).items():
+        for label, call in with_caller_thread(map_cases(args.device), args.caller_thread).items():
             run(label, call, map_targets(), args.repeat, args.device)
 
 
