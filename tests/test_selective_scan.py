@@ -680,3 +680,18 @@ def test_warp_piece_states_are_read_by_their_logical_layout():
     ddelta = warp.backward(grad, None, *args, saved._replace(states=edited), plan)[1]
     changed = (ddelta != as_saved[1]).any(-1)
     assert changed[1, 2] and changed.sum() == 1
+
+
+def test_warp_piece_plan_refuses_states_past_int32_before_launch():
+    """The piece states are indexed element by element in int32: a call whose states would not fit raises a
+    ValueError naming the plan (checked on the shapes alone, before the first launch)."""
+    from unilion.kernels.selective_scan import warp
+
+    warp._check_piece_states_fit(37, 256, 1024, 16)  # the issue's first block at piece 4: 155 M elements
+    with pytest.raises(ValueError, match="plan: a piece plan"):
+        warp._check_piece_states_fit(64, 1024, 2048, 16)
+    u = torch.zeros(1, 1, 1)
+    with pytest.raises(ValueError, match="plan: a piece plan"):  # through the forward: refused before any launch
+        warp.forward(u.expand(2, 2 ** 15, 2 ** 13), u.expand(2, 2 ** 15, 2 ** 13), torch.zeros(2 ** 15, 16),
+                     torch.zeros(2, 1, 16, 2 ** 13), torch.zeros(2, 1, 16, 2 ** 13), None, None, None, False, True,
+                     warp.Plan(True, 64, 2, piece=4))

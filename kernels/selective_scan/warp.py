@@ -236,6 +236,9 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     pieces = chunk // piece if piece else 1  # states the chunk-parallel forward saves a chunk (Plan.piece)
     piece_subs = piece // sub if piece else 1
     piece_states = wp.types.matrix(shape=(piece_subs, pn), dtype=scalar)
+    # the forward's kept and chunk_backward's saved states: element-wise piece states with pieces, else state rows
+    kept_array = wp.array(dtype=scalar) if pieces > 1 else wp.array(dtype=vec)
+    saved_array = wp.array(dtype=scalar) if pieces > 1 else wp.array(dtype=pvec)
     every_states = wp.types.matrix(shape=(-(-nsub // every), pn), dtype=scalar)  # kept starts (Plan.keep_every)
     scalar2 = wp.types.vector(length=2, dtype=scalar)
     pre_steps = wp.types.vector(length=prefetch, dtype=scalar)
@@ -555,18 +558,21 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return x
 
     @wp.func(inline=True)
-    def piece_state_row(piece_index: int, row: int, channels: int) -> int:
-        """Row of channel row ``row``'s state at piece ``piece_index`` (k * pieces + p) in the piece states: laid
-        out (pieces of all chunks, batch * dim, N), channels innermost (``_piece_states``)."""
-        return piece_index * channels + row
+    def piece_state_at(piece_index: int, i: int, row: int, channels: int) -> int:
+        """Element of state ``i`` of channel row ``row`` (b * dim + d) at piece ``piece_index`` (k * pieces + p) in
+        the piece states, laid out (pieces of all chunks, N, batch * dim): channels innermost (``_piece_states``)."""
+        return (piece_index * n + i) * channels + row
 
     @wp.func(inline=True)
-    def keep_piece(kept: wp.array(dtype=vec), k: int, row: int, channels: int, step: int, h: vec, save: int):
-        """The forward's state ``h`` of channel row ``row`` (b * dim + d) before step ``step`` of chunk ``k``, kept if
-        ``save`` and the step starts a piece (``Plan.piece``). Piece-major rows (``piece_state_row``): the threads
-        of a warp (adjacent channels) store one contiguous run, not a row each a chunk row's pieces apart."""
+    def keep_piece(kept: wp.array(dtype=scalar), k: int, row: int, channels: int, step: int, h: vec, save: int):
+        """The forward's state ``h`` of channel row ``row`` before step ``step`` of chunk ``k``, kept if ``save`` and
+        the step starts a piece (``Plan.piece``). Element by element (``piece_state_at``): each of a warp's stores
+        is one contiguous run over its adjacent channels (a vector store would be N scalar stores each its own
+        row apart)."""
         if save != 0 and step % piece == 0:
-            kept[piece_state_row(k * pieces + step // piece, row, channels)] = h
+            first = piece_state_at(k * pieces + step // piece, 0, row, channels)
+            for i in range(wp.static(n)):
+                kept[first + i * channels] = h[i]
 
     @wp.func(inline=True)
     def pick_row(kept: piece_states, s: int) -> pvec:
@@ -666,7 +672,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                      Bt: wp.array(dtype=vec), Ct: wp.array(dtype=vec), D: wp.array(dtype=scalar),
                      z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
                      out: wp.array(dtype=scalar), last: wp.array(dtype=vec), states: wp.array(dtype=vec),
-                     kept: wp.array(dtype=vec), strides: wp.array(dtype=wp.vec3i)):
+                     kept: kept_array, strides: wp.array(dtype=wp.vec3i)):
         # parallel: ``states`` holds every chunk's true start state (from ``carry_states``) and is read; with
         # ``save`` and pieces (Plan.piece), ``kept`` gets the state at every piece's start
         item = work_item(wp.tid() + offset, batch, dim, length, batch_major, parallel)
@@ -936,7 +942,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                        use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
                        A: wp.array(dtype=pvec), Bt: wp.array(dtype=pvec), Ct: wp.array(dtype=pvec),
                        D: wp.array(dtype=scalar), z: wp.array(dtype=scalar), bias: wp.array(dtype=scalar),
-                       states: wp.array(dtype=pvec), dout: wp.array(dtype=scalar), carries: wp.array(dtype=pvec),
+                       states: saved_array, dout: wp.array(dtype=scalar), carries: wp.array(dtype=pvec),
                        du: wp.array(dtype=scalar), ddelta: wp.array(dtype=scalar), dz: wp.array(dtype=scalar),
                        dBt: wp.array(dtype=pvec), dCt: wp.array(dtype=pvec), dB_flat: wp.array(dtype=scalar),
                        dC_flat: wp.array(dtype=scalar), dA_rows: wp.array(dtype=pvec),
@@ -988,10 +994,13 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             for pr in range(npieces):
                 p = npieces - 1 - pr
                 p0 = t0 + p * piece
-                state_row = at  # piece = chunk: the chunk start states (batch, dim, chunks, N)
-                if wp.static(pieces > 1):
-                    state_row = piece_state_row(item[2] * pieces + p, row, channels)
-                h = states[state_row * split + share]
+                h = pvec()
+                if wp.static(pieces > 1):  # the thread's share of the piece's start state (``piece_state_at``)
+                    first = piece_state_at(item[2] * pieces + p, share * pn, row, channels)
+                    for j in range(wp.static(pn)):
+                        h[j] = states[first + j * channels]
+                else:  # piece = chunk: the chunk start states (batch, dim, chunks, N) as rows of shares
+                    h = states[at * split + share]
                 kept = piece_states()
                 here = wp.min(piece_subs, (t1 - p0 + sub - 1) // sub)  # a runtime count: the reverse walk stays rolled
                 for s in range(piece_subs):  # unrolled: constant rows (steps past the chunk's end are no-ops)
@@ -1256,16 +1265,23 @@ class Saved(NamedTuple):
 
 def _piece_states(u: torch.Tensor, count: int, n: int) -> torch.Tensor:
     """Storage for the piece start states a ``Plan.piece`` forward saves: (batch, dim, count, N), a view of
-    (count, batch, dim, N) memory, the kernels' piece-major rows (``piece_state_row``), so that a warp's stores and
-    loads of them are contiguous."""
+    (count, N, batch, dim) memory, the kernels' layout (``piece_state_at``), in which each of a warp's stores and
+    loads of them is contiguous."""
     batch, dim = u.shape[:2]
-    return u.new_empty(count, batch, dim, n).permute(1, 2, 0, 3)
+    return u.new_empty(count, n, batch, dim).permute(2, 3, 0, 1)
+
+
+def _check_piece_states_fit(batch: int, dim: int, count: int, n: int) -> None:
+    """The piece states are indexed element by element in int32 (``piece_state_at``): refuse what would overflow."""
+    if batch * dim * count * n >= 2 ** 31:
+        raise ValueError(f"plan: a piece plan would save {batch * dim * count * n:,} state elements for this call, "
+                         f"more than int32 indexing reaches; use a plan with a longer piece or none")
 
 
 def _piece_major(states: torch.Tensor) -> torch.Tensor:
-    """(batch, dim, count, N) piece states as the (count, batch, dim, N) rows the kernels index (a copy only for
-    states not laid out by ``_piece_states``)."""
-    return states.permute(2, 0, 1, 3)
+    """(batch, dim, count, N) piece states as the (count, N, batch, dim) elements the kernels index (contiguous for
+    the states ``_piece_states`` made; ``_flat`` copies any others)."""
+    return states.permute(2, 3, 0, 1)
 
 
 def _per_step(t: torch.Tensor | None, plan: Plan) -> torch.Tensor | None:
@@ -1356,6 +1372,8 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     nchunks = plan.chunks(length)
     channels = batch * dim
     if plan.parallel and channels * nchunks > 0:
+        if save_for_backward and plan.piece and plan.chunk > plan.piece:  # before any launch
+            _check_piece_states_fit(batch, dim, plan.saved_states(length), n)
         # the first launch (chunk_ends) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
@@ -1378,7 +1396,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         starts = _rows(states, ks.vec)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, int(keep_pieces), 1, *arrays, _span(out), _rows(last, ks.vec), starts,
-                 _rows(_piece_major(kept), ks.vec) if keep_pieces else starts, strides], u)
+                 _flat(_piece_major(kept)) if keep_pieces else starts, strides], u)
         states = kept
     else:
         ks, sizes, arrays, (bt, ct) = _common(u, delta, A, B, C, D, z, delta_bias, delta_softplus, plan)
@@ -1472,10 +1490,10 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
             def shares(t: torch.Tensor) -> Any:  # N-rows as ``split`` rows of N / split states
                 return _rows(t if t.is_contiguous() else t.reshape(*t.shape[:-1], split, n // split), ks.pvec)
 
+            saved_states = _flat(_piece_major(states)) if ks.pieces > 1 else shares(states)
             warp_runtime.launch(ks.chunk_backward, channels * nchunks * split,
                                 [*sizes, arrays[0], arrays[1], shares(A), shares(bt), shares(ct), *arrays[5:],
-                                 shares(_piece_major(states) if ks.pieces > 1 else states), dout, shares(carries),
-                                 *spans, shares(dBt), shares(dCt), *sums[:2],
+                                 saved_states, dout, shares(carries), *spans, shares(dBt), shares(dCt), *sums[:2],
                                  shares(dA_rows), *sums[2:], strides],
                                 like=u, block_dim=ks.block_dim or None)
             if ks.partials:
