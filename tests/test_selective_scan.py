@@ -165,6 +165,19 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
     check_plan_against_reference(plan, case, torch.device("cpu"))
 
 
+@pytest.mark.parametrize("chunk,sub,prefetch,piece", [(64, 2, 8, 4), (32, 4, 1, 8), (16, 2, 3, 8), (64, 2, 8, 32)])
+@pytest.mark.parametrize("case", [Case(1, 16, groups=2), Case(130, 16, groups=2, batch=2, dim=64),
+                                  Case(150, 4, z=False, D=False, bias=False, softplus=False),
+                                  Case(300, 1, last=False, groups=4)], ids=str)
+def test_warp_recomputed_piece_states_match_reference(chunk, sub, prefetch, piece, case):
+    """``Plan.recompute_pieces``: the forward saves the chunk start states only, the backward recomputes the piece
+    states from them (``piece_starts``), including chunks cut short by L and pieces cut short by the chunk's end."""
+    from unilion.kernels.selective_scan import warp
+
+    plan = warp.Plan(True, chunk, sub, prefetch=prefetch, piece=piece, recompute_pieces=True)
+    check_plan_against_reference(plan, case, torch.device("cpu"))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA-only schedule options need a GPU")
 @pytest.mark.parametrize("options", [dict(), dict(shuffle=True), dict(shuffle=True, split=2),
                                      dict(shuffle=True, split=2, keep_starts=True), dict(keep_starts=True),
@@ -177,6 +190,9 @@ def test_warp_chunk_parallel_schedule_matches_reference(chunk, sub, keep_starts,
                                      dict(shuffle=True, split=2, keep_starts=True, backward_registers=96),
                                      dict(shuffle=True, split=2, piece=4, prefetch=8),
                                      dict(shuffle=True, split=2, piece=16, partials=True, backward_registers=128),
+                                     dict(shuffle=True, split=2, piece=4, prefetch=8, recompute_pieces=True),
+                                     dict(shuffle=True, split=2, piece=8, recompute_pieces=True,
+                                          backward_registers=144),
                                      dict(shuffle=True, split=2, keep_starts=True, keep_every=2, prefetch=8)],
                          ids=str)
 @pytest.mark.parametrize("case", [Case(130, 16, groups=2, batch=2, dim=64), Case(70, 4, z=False, batch=1, dim=32),
@@ -245,7 +261,8 @@ def check_plan_against_reference(plan, case: Case, device: torch.device) -> None
     on_device = tuple(t.to(device) if isinstance(t, torch.Tensor) else t for t in args)
     out, last, saved = warp.forward(*on_device, True, plan)
     ref_out, ref_last, ref_saved = reference.forward(*args, True)
-    per_chunk = plan.chunk // plan.piece if plan.parallel and plan.piece else 1  # a state a piece, or a chunk
+    saves_pieces = plan.parallel and plan.piece and not plan.recompute_pieces
+    per_chunk = plan.chunk // plan.piece if saves_pieces else 1  # a state a piece, or a chunk
     expected_states = math.ceil(case.length / plan.chunk) * per_chunk
     assert saved.states.shape == (case.batch, case.dim, expected_states, case.n)
     assert plan.saved_states(case.length) == expected_states
@@ -605,7 +622,8 @@ def test_backward_register_cap_reaches_the_cuda_kernel():
                                              (dict(piece=4, by_state=True), "piece"),
                                              (dict(keep_every=2), "keep_every"),
                                              (dict(keep_every=9, keep_starts=True), "keep_every"),
-                                             (dict(keep_every=2, keep_starts=True, piece=4), "keep_every")], ids=str)
+                                             (dict(keep_every=2, keep_starts=True, piece=4), "keep_every"),
+                                             (dict(recompute_pieces=True), "recompute_pieces")], ids=str)
 def test_warp_plan_rejects_bad_schedules(options, message):
     from unilion.kernels.selective_scan import warp
 
@@ -627,6 +645,8 @@ def test_warp_plan_names_and_the_chosen_default():
     assert (named.chunk, named.sub, named.partials, named.prefetch, named.backward_registers, named.piece) == (
         32, 2, True, 4, 96, 8)
     assert warp.Plan.from_name("64x2sg2").keep_every == 2
+    recomputed = warp.Plan.from_name("64x2fswpce8m144k8")
+    assert recomputed.recompute_pieces and recomputed.piece == 8 and recomputed.saved_states(4096) == 64
     for bad in ("64x2z", "64", "64x2m128e8"):
         with pytest.raises(ValueError, match="plan name"):
             warp.Plan.from_name(bad)

@@ -95,6 +95,9 @@ class Plan:
     #               piece / sub sub-chunk starts held in registers (constant rows, read by selects), where
     #               ``keep_starts`` keeps a chunk's starts in local memory (2 KB of traffic a thread at 64x2 on
     #               CUDA); 0: off
+    recompute_pieces: bool = False  # with ``piece``: the forward saves only the chunk start states (as without pieces)
+    #                                 and the backward recomputes the piece states from them first (``piece_starts``,
+    #                                 a transient buffer): the forward and its saved memory stay the default's
     prefetch: int = 1  # chunk-parallel forward's output pass: per-step inputs of ``prefetch`` steps are loaded
     #                    (and their pointwise factors computed) before those steps' recurrence runs, so their
     #                    load latencies overlap (1: step by step). 8: that pass 0.79 -> 0.64 ms on an H100; the
@@ -113,6 +116,9 @@ class Plan:
                                          and 2 <= self.keep_every <= 8):
             raise ValueError(f"plan: keep_every ({self.keep_every}) other than 1 needs keep_starts on the "
                              f"chunk-parallel schedule without piece or by_state, and must be in [2, 8]")
+        if self.recompute_pieces and not (self.piece and self.chunk > self.piece):
+            raise ValueError(f"plan: recompute_pieces needs a piece ({self.piece}) shorter than the chunk "
+                             f"({self.chunk})")
         if self.piece and not (self.parallel and not self.by_state and self.chunk % self.piece == 0
                                and self.piece % self.sub == 0 and self.piece // self.sub <= 16):
             raise ValueError(f"plan: piece ({self.piece}) needs the chunk-parallel schedule without by_state, must "
@@ -125,7 +131,8 @@ class Plan:
         channel) or ``CHUNKxSUB`` (chunk-parallel), then flags: f fast math, a plain atomics for dB/dC (CUDA), s keep
         the sub-chunk starts, b backward state by state, w dB/dC block sums by warp shuffles, p / q two / four
         threads per (chunk, channel) in the chunk-parallel backward (need w), r per-warp dB/dC slices instead of
-        atomics (``partials``; needs w); then optional ``eN`` (``prefetch``), ``mN`` (``backward_registers``), ``kN``
+        atomics (``partials``; needs w), c the backward recomputes the piece states (``recompute_pieces``; needs kN);
+        then optional ``eN`` (``prefetch``), ``mN`` (``backward_registers``), ``kN``
         (``piece``), ``gN`` (``keep_every``), in that order. E.g. the CUDA default is ``64x2fswpe8m128``."""
         match = re.fullmatch(rf"(seq|\d+x\d+)([{_PLAN_FLAGS}]*)(?:e(\d+))?(?:m(\d+))?(?:k(\d+))?(?:g(\d+))?", name)
         if match is None:
@@ -137,7 +144,7 @@ class Plan:
                     keep_starts="s" in flags, by_state="b" in flags, shuffle="w" in flags,
                     split=4 if "q" in flags else 2 if "p" in flags else 1, partials="r" in flags,
                     prefetch=int(prefetch or 1), backward_registers=int(registers or 0), piece=int(piece or 0),
-                    keep_every=int(every or 1))
+                    keep_every=int(every or 1), recompute_pieces="c" in flags)
 
     @staticmethod
     def for_device(device: torch.device) -> "Plan":
@@ -152,8 +159,10 @@ class Plan:
         return -(-length // self.chunk)
 
     def saved_states(self, length: int) -> int:
-        """States the forward saves a channel for the backward: one a chunk, or one a piece (``piece``)."""
-        return self.chunks(length) * (self.chunk // self.piece if self.parallel and self.piece else 1)
+        """States the forward saves a channel for the backward: one a chunk, or one a piece (``piece``, unless the
+        backward recomputes them: ``recompute_pieces``)."""
+        saves_pieces = self.parallel and self.piece and not self.recompute_pieces
+        return self.chunks(length) * (self.chunk // self.piece if saves_pieces else 1)
 
 
 # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk starts,
@@ -162,7 +171,7 @@ class Plan:
 _DEFAULT_CUDA = Plan(True, CHUNK_CUDA, SUB_CUDA, True, keep_starts=True, shuffle=True, split=2,
                      prefetch=PREFETCH_CUDA, backward_registers=BACKWARD_REGISTERS_CUDA)
 _DEFAULT_CPU = Plan(False, CHUNK, SUB_CPU)
-_PLAN_FLAGS = "afsbwpqr"
+_PLAN_FLAGS = "afsbwpqrc"
 _chosen: list[Plan | None] = [Plan.from_name(os.environ["UNILION_SCAN_PLAN"]) if os.environ.get("UNILION_SCAN_PLAN")
                               else None]
 
@@ -211,7 +220,8 @@ _CPU_FLAGS = "-march=native -mprefer-vector-width=512 -mreassociate -fno-signed-
 def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chunk: int, sub: int,
              fast_math: bool, chunk_parallel: bool, keep_starts: bool = False, by_state: bool = False,
              shuffle: bool = False, split: int = 1, prefetch: int = 1, partials: bool = False,
-             backward_registers: int = 0, piece: int = 0, every: int = 1) -> types.SimpleNamespace:
+             backward_registers: int = 0, piece: int = 0, every: int = 1,
+             recompute_pieces: bool = False) -> types.SimpleNamespace:
     """Kernels for state size ``n``, scalar type ``float32``/``float64``, device kind, whether the output is
     gated by silu(z), whether the backward reduces dB/dC over the channels of a thread block before its
     atomics (CUDA, blocks of ``BLOCK`` channels of one (batch, group)), chunk and sub-chunk lengths, fast
@@ -235,9 +245,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
     sub_steps = wp.types.vector(length=sub, dtype=scalar)
     pieces = chunk // piece if piece else 1  # states the chunk-parallel forward saves a chunk (Plan.piece)
     piece_subs = piece // sub if piece else 1
+    forward_pieces = 1 if recompute_pieces else pieces  # the states a chunk the forward saves (Plan.recompute_pieces)
     piece_states = wp.types.matrix(shape=(piece_subs, pn), dtype=scalar)
     # the forward's kept and chunk_backward's saved states: element-wise piece states with pieces, else state rows
-    kept_array = wp.array(dtype=scalar) if pieces > 1 else wp.array(dtype=vec)
+    kept_array = wp.array(dtype=scalar) if forward_pieces > 1 else wp.array(dtype=vec)
     saved_array = wp.array(dtype=scalar) if pieces > 1 else wp.array(dtype=pvec)
     every_states = wp.types.matrix(shape=(-(-nsub // every), pn), dtype=scalar)  # kept starts (Plan.keep_every)
     scalar2 = wp.types.vector(length=2, dtype=scalar)
@@ -564,15 +575,20 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         return (piece_index * n + i) * channels + row
 
     @wp.func(inline=True)
+    def store_piece_state(kept: wp.array(dtype=scalar), piece_index: int, row: int, channels: int, h: vec):
+        """``h``, channel row ``row``'s state at piece ``piece_index``, into the piece states element by element."""
+        first = piece_state_at(piece_index, 0, row, channels)
+        for i in range(wp.static(n)):
+            kept[first + i * channels] = h[i]
+
+    @wp.func(inline=True)
     def keep_piece(kept: wp.array(dtype=scalar), k: int, row: int, channels: int, step: int, h: vec, save: int):
         """The forward's state ``h`` of channel row ``row`` before step ``step`` of chunk ``k``, kept if ``save`` and
         the step starts a piece (``Plan.piece``). Element by element (``piece_state_at``): each of a warp's stores
         is one contiguous run over its adjacent channels (a vector store would be N scalar stores each its own
         row apart)."""
         if save != 0 and step % piece == 0:
-            first = piece_state_at(k * pieces + step // piece, 0, row, channels)
-            for i in range(wp.static(n)):
-                kept[first + i * channels] = h[i]
+            store_piece_state(kept, k * pieces + step // piece, row, channels, h)
 
     @wp.func(inline=True)
     def pick_row(kept: piece_states, s: int) -> pvec:
@@ -710,7 +726,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                             pgates[j] = silu1(get(z, ix(pz, tj)))
                     for j in range(prefetch):
                         if t + j < t1:
-                            if wp.static(pieces > 1):
+                            if wp.static(forward_pieces > 1):
                                 keep_piece(kept, k, row, batch * dim, t + j - t0, h, save)
                             h = wp.cw_mul(vdecay(pdts[j] * a2), h) + (pdts[j] * pus[j]) * getv(Bt, bc + t + j)
                             y = wp.dot(getv(Ct, bc + t + j), h) + dd * pus[j]
@@ -728,7 +744,7 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
                     gates = map_silu(load_chunk(z, pz, t0, t1, zero))
             for t in range(t0, t1):
                 dt = zero
-                if wp.static(chunk_parallel and pieces > 1):
+                if wp.static(chunk_parallel and forward_pieces > 1):
                     keep_piece(kept, k, row, batch * dim, t - t0, h, save)
                 if wp.static(chunk_parallel):
                     dt = step_dt(delta, pdelta, t, db, use_softplus)
@@ -773,6 +789,34 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
             total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
+
+    @wp.kernel(module="unique", module_options=options, cuda_max_registers=PASS_REGISTERS_CUDA)
+    def piece_starts(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
+                     use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
+                     A: wp.array(dtype=vec), Bt: wp.array(dtype=vec), bias: wp.array(dtype=scalar),
+                     starts: wp.array(dtype=vec), kept: wp.array(dtype=scalar), strides: wp.array(dtype=wp.vec3i)):
+        """Backward under ``Plan.recompute_pieces``: each (chunk, channel) reruns its chunk from its saved start state
+        as far as its last piece's start, keeping the state at every piece's start (``keep_piece``): what a piece
+        plan's forward saves otherwise."""
+        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
+        pu = place(strides[U], item)
+        pdelta = place(strides[DELTA], item)
+        rows = offsets(item, dim, length, group_size, groups)
+        row = rows[0]
+        bc = rows[1]
+        a2 = A[item[1]] * log2e
+        nchunks = (length + CHUNK - 1) // CHUNK
+        span = chunk_span(item, length)
+        t0 = span[0]
+        npieces = (span[1] - t0 + piece - 1) // piece  # the last one may be cut short by L: only its start is kept
+        db = bias[item[1]]
+        h = starts[row * nchunks + item[2]]
+        for p in range(npieces):
+            store_piece_state(kept, item[2] * pieces + p, row, batch * dim, h)
+            if p < npieces - 1:
+                for t in range(t0 + p * piece, t0 + (p + 1) * piece):  # rolled: unrolled, it spills at 64 registers
+                    dt = step_dt(delta, pdelta, t, db, use_softplus)
+                    h = wp.cw_mul(vdecay(dt * a2), h) + (dt * get(u, ix(pu, t))) * getv(Bt, bc + t)
 
     @wp.kernel(module="unique", module_options=options)
     def carry_states(dim: int, nchunks: int, reverse: int, A: wp.array(dtype=scalar),
@@ -1159,9 +1203,10 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
 
     return types.SimpleNamespace(forward=scan_forward, backward=scan_backward, chunk_backward=chunk_backward,
                                  chunk_backward_states=chunk_backward_states,
-                                 chunk_ends=chunk_ends,
+                                 chunk_ends=chunk_ends, piece_starts=piece_starts,
                                  carry_states=carry_states, chunk_carries=chunk_carries, vec=vec, pvec=pvec, split=split,
-                                 partials=partials, pieces=pieces, block_dim=BLOCK if tiled else 0)
+                                 partials=partials, pieces=pieces, forward_pieces=forward_pieces,
+                                 block_dim=BLOCK if tiled else 0)
 
 
 def _launch(kernel: Any, count: int, unit: int, inputs: list[Any], like: torch.Tensor, block_dim: int = 0) -> None:
@@ -1317,7 +1362,8 @@ def _schedule(u: torch.Tensor, A: torch.Tensor, B: torch.Tensor, z: torch.Tensor
                   cuda and plan.fast_math, plan.parallel, plan.parallel and plan.keep_starts,
                   plan.parallel and plan.by_state, plan.shuffle, split,
                   plan.prefetch if plan.parallel else 1, partials, plan.backward_registers if cuda else 0,
-                  plan.piece if plan.parallel else 0, plan.keep_every if plan.parallel else 1)
+                  plan.piece if plan.parallel else 0, plan.keep_every if plan.parallel else 1,
+                  plan.parallel and plan.recompute_pieces)
     # channels batch-major (a block is one (batch, group)) on the CPU and when tiled; else batch-fastest
     return ks, [batch, dim, length, dim // groups, groups, int(not cuda or tiled), int(delta_softplus)]
 
@@ -1374,7 +1420,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     channels = batch * dim
     if plan.parallel and channels * nchunks > 0:
         if save_for_backward and plan.piece and plan.chunk > plan.piece:  # before any launch
-            _check_piece_states_fit(batch, dim, plan.saved_states(length), n)
+            _check_piece_states_fit(batch, dim, nchunks * (plan.chunk // plan.piece), n)
         # the first launch (chunk_ends) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
@@ -1392,7 +1438,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
                   bias_flat]
         last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
-        keep_pieces = save_for_backward and ks.pieces > 1
+        keep_pieces = save_for_backward and ks.forward_pieces > 1
         kept = _piece_states(u, plan.saved_states(length), n) if keep_pieces else states
         starts = _rows(states, ks.vec)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
@@ -1458,6 +1504,8 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
     if parallel_launch:
+        if plan.recompute_pieces:  # before any launch
+            _check_piece_states_fit(batch, dim, nchunks * (plan.chunk // plan.piece), n)
         # the first launch (chunk_carries) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
@@ -1491,6 +1539,12 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
             def shares(t: torch.Tensor) -> Any:  # N-rows as ``split`` rows of N / split states
                 return _rows(t if t.is_contiguous() else t.reshape(*t.shape[:-1], split, n // split), ks.pvec)
 
+            if ks.pieces > 1 and ks.forward_pieces == 1:  # recompute_pieces: this backward's piece states
+                pieces = _piece_states(u, nchunks * ks.pieces, n)
+                warp_runtime.launch(ks.piece_starts, channels * nchunks,
+                                    [*sizes, arrays[0], delta_span, a_rows, arrays[3], bias_flat, _rows(states, ks.vec),
+                                     _flat(_piece_major(pieces)), read_strides], like=u)
+                states = pieces
             saved_states = _flat(_piece_major(states)) if ks.pieces > 1 else shares(states)
             warp_runtime.launch(ks.chunk_backward, channels * nchunks * split,
                                 [*sizes, arrays[0], arrays[1], shares(A), shares(bt), shares(ct), *arrays[5:],
