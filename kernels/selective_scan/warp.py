@@ -763,29 +763,39 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         if item[3] == nchunks:
             last[row] = h
 
+    @wp.func(inline=True)
+    def chunk_pass_start(tid: int, batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
+                         strides: wp.array(dtype=wp.vec3i)) -> tuple[wp.vec4i, wp.vec2i, wp.vec2i, wp.vec2i]:
+        """-> (work item, u's place, delta's place, (row, its first row in Bt)) of a chunk pass's thread ``tid``."""
+        item = work_item(tid, batch, dim, length, batch_major, 1)
+        return (item, place(strides[U], item), place(strides[DELTA], item),
+                offsets(item, dim, length, group_size, groups))
+
+    @wp.func(inline=True)
+    def state_step(h: vec, t: int, delta: wp.array(dtype=scalar), pdelta: wp.vec2i, db: scalar, use_softplus: int,
+                   a2: vec, u: wp.array(dtype=scalar), pu: wp.vec2i, Bt: wp.array(dtype=vec), bc: int
+                   ) -> tuple[vec, scalar]:
+        """-> (the state after step ``t`` of the recurrence from ``h``, that step's dt); ``a2`` is A * log2(e)."""
+        dt = step_dt(delta, pdelta, t, db, use_softplus)
+        return wp.cw_mul(vdecay(dt * a2), h) + (dt * get(u, ix(pu, t))) * getv(Bt, bc + t), dt
+
     @wp.kernel(module="unique", module_options=options, cuda_max_registers=PASS_REGISTERS_CUDA)
     def chunk_ends(batch: int, dim: int, length: int, group_size: int, groups: int, batch_major: int,
                    use_softplus: int, u: wp.array(dtype=scalar), delta: wp.array(dtype=scalar),
                    A: wp.array(dtype=vec), Bt: wp.array(dtype=vec), bias: wp.array(dtype=scalar),
                    ends: wp.array(dtype=vec), dt_sums: wp.array(dtype=scalar), strides: wp.array(dtype=wp.vec3i)):
         """Parallel forward, pass 1: each (chunk, channel) runs its chunk from a zero state."""
-        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
-        pu = place(strides[U], item)
-        pdelta = place(strides[DELTA], item)
-        rows = offsets(item, dim, length, group_size, groups)
+        item, pu, pdelta, rows = chunk_pass_start(wp.tid(), batch, dim, length, group_size, groups, batch_major,
+                                                  strides)
         row = rows[0]
-        bc = rows[1]
         a2 = A[item[1]] * log2e
         nchunks = (length + CHUNK - 1) // CHUNK
         span = chunk_span(item, length)
-        t0 = span[0]
-        t1 = span[1]
         db = bias[item[1]]
         h = vec()
         total = zero
-        for t in range(t0, t1):
-            dt = step_dt(delta, pdelta, t, db, use_softplus)
-            h = wp.cw_mul(vdecay(dt * a2), h) + (dt * get(u, ix(pu, t))) * getv(Bt, bc + t)
+        for t in range(span[0], span[1]):
+            h, dt = state_step(h, t, delta, pdelta, db, use_softplus, a2, u, pu, Bt, rows[1])
             total += dt
         ends[row * nchunks + item[2]] = h
         dt_sums[row * nchunks + item[2]] = total
@@ -798,25 +808,20 @@ def _kernels(n: int, scalar_name: str, cuda: bool, gated: bool, tiled: bool, chu
         """Backward under ``Plan.recompute_pieces``: each (chunk, channel) reruns its chunk from its saved start state
         as far as its last piece's start, keeping the state at every piece's start (``keep_piece``): what a piece
         plan's forward saves otherwise."""
-        item = work_item(wp.tid(), batch, dim, length, batch_major, 1)
-        pu = place(strides[U], item)
-        pdelta = place(strides[DELTA], item)
-        rows = offsets(item, dim, length, group_size, groups)
+        item, pu, pdelta, rows = chunk_pass_start(wp.tid(), batch, dim, length, group_size, groups, batch_major,
+                                                  strides)
         row = rows[0]
-        bc = rows[1]
         a2 = A[item[1]] * log2e
         nchunks = (length + CHUNK - 1) // CHUNK
-        span = chunk_span(item, length)
-        t0 = span[0]
-        npieces = (span[1] - t0 + piece - 1) // piece  # the last one may be cut short by L: only its start is kept
+        t0 = chunk_span(item, length)[0]
+        npieces = (chunk_span(item, length)[1] - t0 + piece - 1) // piece  # the last may be cut short by L
         db = bias[item[1]]
         h = starts[row * nchunks + item[2]]
         for p in range(npieces):
             store_piece_state(kept, item[2] * pieces + p, row, batch * dim, h)
             if p < npieces - 1:
                 for t in range(t0 + p * piece, t0 + (p + 1) * piece):  # rolled: unrolled, it spills at 64 registers
-                    dt = step_dt(delta, pdelta, t, db, use_softplus)
-                    h = wp.cw_mul(vdecay(dt * a2), h) + (dt * get(u, ix(pu, t))) * getv(Bt, bc + t)
+                    h, dt = state_step(h, t, delta, pdelta, db, use_softplus, a2, u, pu, Bt, rows[1])
 
     @wp.kernel(module="unique", module_options=options)
     def carry_states(dim: int, nchunks: int, reverse: int, A: wp.array(dtype=scalar),
