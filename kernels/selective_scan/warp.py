@@ -1298,12 +1298,11 @@ def empty_like_layout(t: torch.Tensor) -> torch.Tensor:
 
 
 class Saved(NamedTuple):
-    """What ``forward`` keeps for ``backward``: the chunk start states (batch, dim, chunks, N; with ``Plan.piece`` but not
-    ``recompute_pieces``, the piece start states, (batch, dim, chunks * chunk / piece, N), a view of element-major
-    memory: ``_piece_states``),
-    and B and C as the
-    contiguous (batch, groups, L, N) rows the kernels read (copies made by the forward, or views of B and C given
-    time-major), so that the backward copies neither again. Rows left out (None) are made from B and C anew."""
+    """What ``forward`` keeps for ``backward``: the chunk start states (batch, dim, chunks, N; with ``Plan.piece`` but
+    not ``recompute_pieces``, the piece start states, (batch, dim, chunks * chunk / piece, N), a view of
+    element-major memory: ``_piece_states``), and B and C as the contiguous (batch, groups, L, N) rows the kernels
+    read (copies made by the forward, or views of B and C given time-major), so that the backward copies neither
+    again. Rows left out (None) are made from B and C anew."""
 
     states: torch.Tensor
     b_rows: torch.Tensor | None = None
