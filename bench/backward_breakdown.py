@@ -55,14 +55,6 @@ def function_node(output: torch.Tensor, name: str) -> object:
     return node
 
 
-def on_calling_thread(call: Callable[[], object]) -> Callable[[], object]:
-    """``call`` with the autograd engine on the calling thread (no device worker thread)."""
-    def run() -> object:
-        with torch.autograd.set_multithreading_enabled(False):
-            return call()
-    return run
-
-
 def scan_calls(device: str, shape: list[int]) -> dict[str, Callable[[], object]]:
     from unilion.kernels.selective_scan import warp as warp_scan
 
@@ -76,7 +68,8 @@ def scan_calls(device: str, shape: list[int]) -> dict[str, Callable[[], object]]
     saved = warp_scan.forward(*args, True)[2]
     return {
         "scan autograd.grad": lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True),
-        "scan grad, caller thr": on_calling_thread(lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True)),
+        "scan grad, caller thr": host_stamps.on_calling_thread(
+            lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True)),
         "scan node.apply": lambda: node.apply(grad, None),
         "scan warp backward": lambda: warp_scan.backward(grad, None, *args, saved),
     }
@@ -94,7 +87,8 @@ def lift_calls(device: str, batch: int = 1) -> dict[str, Callable[[], object]]:
     rows, inverse, bins_kept, weights = (t.detach() for t in node.saved_tensors)
     return {
         "lift autograd.grad": lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True),
-        "lift grad, caller thr": on_calling_thread(lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True)),
+        "lift grad, caller thr": host_stamps.on_calling_thread(
+            lambda: torch.autograd.grad(kept, leaves, grad, retain_graph=True)),
         "lift node.apply": lambda: node.apply(grad, None),
         "lift warp backward": lambda: warp_lift.lift_backward(grad, rows, inverse, bins_kept, weights,
                                                               node.probs_shape, node.grid, True, True),

@@ -118,6 +118,15 @@ def workload(num_voxels: int = 100_000, keep: float = 1.0, seed: int = 0) -> tup
     return dense[torch.randperm(dense.shape[0], generator=gen)[:num_voxels].sort().values], samples
 
 
+def layer_inputs(num_voxels: int, device: torch.device | str, dtype: torch.dtype = torch.float32
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(features [num_voxels, CHANNELS], weight [3, 3, 3, CHANNELS, CHANNELS]) of the benchmark's layer, seeded."""
+    gen = torch.Generator().manual_seed(1)
+    features = torch.randn(num_voxels, CHANNELS, generator=gen).to(device, dtype)
+    weight = (torch.randn(3, 3, 3, CHANNELS, CHANNELS, generator=gen) / math.sqrt(27 * CHANNELS)).to(device, dtype)
+    return features, weight
+
+
 # Timing -------------------------------------------------------------------------------------------------------
 
 
@@ -307,9 +316,7 @@ def main(argv: list[str] | None = None) -> int:
 
     coords, batch_size = workload(args.voxels, args.keep)
     coords = coords.to(device)
-    gen = torch.Generator().manual_seed(1)
-    features = torch.randn(coords.shape[0], CHANNELS, generator=gen).to(device, dtype)
-    weight = (torch.randn(3, 3, 3, CHANNELS, CHANNELS, generator=gen) / math.sqrt(27 * CHANNELS)).to(device, dtype)
+    features, weight = layer_inputs(coords.shape[0], device, dtype)
     kmap = build_kernel_map(coords, SPATIAL_SHAPE, 3, backend="reference")
     pairs = sum(kmap.pair_counts())
     gflop = 2 * pairs * CHANNELS * CHANNELS / 1e9

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import math
 import statistics
 import time
 from collections.abc import Callable, Iterator
@@ -64,8 +63,13 @@ def timed(targets: dict[str, Target]) -> Iterator[dict[str, list[tuple[float, fl
                 delattr(owner, name)
 
 
+def synchronizer(device: str) -> Callable[[], None]:
+    """Waits for ``device``'s queued work (nothing to wait for on the CPU)."""
+    return torch.cuda.synchronize if device == "cuda" else (lambda: None)
+
+
 def run(label: str, call: Callable[[], object], targets: dict[str, Target], repeat: int, device: str) -> None:
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    sync = synchronizer(device)
     for _ in range(3):
         call()
     walls: list[float] = []
@@ -179,18 +183,13 @@ def map_cases(device: str) -> dict[str, Callable[[], object]]:
     stamps then say whether the calls around it slow it down."""
     subm_conv = importlib.import_module("unilion.autograd.subm_conv")
     coords = subm_bench.workload(100_000, 0.35)[0].to(device)
-    gen = torch.Generator().manual_seed(1)
-    channels = subm_bench.CHANNELS
-    features = torch.randn(coords.shape[0], channels, generator=gen)
-    weight = torch.randn(3, 3, 3, channels, channels, generator=gen) / math.sqrt(27 * channels)
+    x, w = (t.requires_grad_() for t in subm_bench.layer_inputs(coords.shape[0], device))
 
     def build() -> object:
         return subm_conv.build_kernel_map(coords, subm_bench.SPATIAL_SHAPE, 3, backend="warp")
 
     kmap = build()
-    x = features.to(device).requires_grad_()
-    w = weight.to(device).requires_grad_()
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    sync = synchronizer(device)
 
     def after_fwd_bwd() -> object:
         out = subm_conv.subm_conv3d(x, kmap, w, backend="warp")

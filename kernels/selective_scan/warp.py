@@ -158,11 +158,17 @@ class Plan:
     def chunks(self, length: int) -> int:
         return -(-length // self.chunk)
 
+    def pieces(self, length: int) -> int:
+        """Piece start states a channel (``piece``: what the forward saves, or the backward recomputes with
+        ``recompute_pieces``); 0 where a chunk is one piece or there are none."""
+        has_pieces = self.parallel and self.piece and self.chunk > self.piece
+        return self.chunks(length) * (self.chunk // self.piece) if has_pieces else 0
+
     def saved_states(self, length: int) -> int:
         """States the forward saves a channel for the backward: one a chunk, or one a piece (``piece``, unless the
         backward recomputes them: ``recompute_pieces``)."""
-        saves_pieces = self.parallel and self.piece and not self.recompute_pieces
-        return self.chunks(length) * (self.chunk // self.piece if saves_pieces else 1)
+        pieces = self.pieces(length)
+        return pieces if pieces and not self.recompute_pieces else self.chunks(length)
 
 
 # fast math: 8-10 % faster on an H200 (2026-12-13), results within 4e-7 of the precise build; kept sub-chunk starts,
@@ -1424,8 +1430,8 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
     nchunks = plan.chunks(length)
     channels = batch * dim
     if plan.parallel and channels * nchunks > 0:
-        if save_for_backward and plan.piece and plan.chunk > plan.piece:  # before any launch
-            _check_piece_states_fit(batch, dim, nchunks * (plan.chunk // plan.piece), n)
+        if save_for_backward and plan.pieces(length):  # before any launch; the backward's, too
+            _check_piece_states_fit(batch, dim, plan.pieces(length), n)
         # the first launch (chunk_ends) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
@@ -1444,7 +1450,7 @@ def forward(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tens
         last = u.new_zeros(batch, dim, n)
         states = _carry(ks, u, A, ends, dt_sums, None, reverse=False)
         keep_pieces = save_for_backward and ks.forward_pieces > 1
-        kept = _piece_states(u, plan.saved_states(length), n) if keep_pieces else states
+        kept = _piece_states(u, plan.pieces(length), n) if keep_pieces else states
         starts = _rows(states, ks.vec)
         _launch(ks.forward, channels * nchunks, dim // B.shape[1],
                 [*sizes, int(keep_pieces), 1, *arrays, _span(out), _rows(last, ks.vec), starts,
@@ -1509,8 +1515,6 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
     channels = batch * dim
     parallel_launch = plan.parallel and channels * nchunks > 0
     if parallel_launch:
-        if plan.recompute_pieces:  # before any launch
-            _check_piece_states_fit(batch, dim, nchunks * (plan.chunk // plan.piece), n)
         # the first launch (chunk_carries) goes out after only what it takes: the GPU idles until then
         ks, sizes = _schedule(u, A, B, z, delta_softplus, plan)
         zeros = u.new_zeros(dim) if D is None or delta_bias is None else None
@@ -1545,7 +1549,7 @@ def backward(grad_out: torch.Tensor, grad_last: torch.Tensor | None, u: torch.Te
                 return _rows(t if t.is_contiguous() else t.reshape(*t.shape[:-1], split, n // split), ks.pvec)
 
             if ks.pieces > 1 and ks.forward_pieces == 1:  # recompute_pieces: this backward's piece states
-                pieces = _piece_states(u, nchunks * ks.pieces, n)
+                pieces = _piece_states(u, plan.pieces(length), n)
                 warp_runtime.launch(ks.piece_starts, channels * nchunks,
                                     [*sizes, arrays[0], delta_span, a_rows, arrays[3], bias_flat, _rows(states, ks.vec),
                                      _flat(_piece_major(pieces)), read_strides], like=u)
